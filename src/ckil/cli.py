@@ -1,0 +1,455 @@
+"""The ``ckil`` command line: collect, train, evaluate, info, quickstart.
+
+Every user error (missing file, bad format version, unknown environment or algorithm, data
+that does not match the environment, a bad option value) is one line on stderr and exit
+code 2. ``--json`` prints one JSON object on stdout instead of the human-readable text.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from ckil.errors import CkilError
+
+EXIT_USAGE = 2
+
+# Modules that add sub-commands: each defines add_commands(subparsers, common, formatter).
+_EXTRA_COMMANDS: list[str] = []
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Show defaults, except for algorithm options, whose help already names the
+    algorithm's default (their parser default is None, meaning "not given")."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.dest.startswith("algo_"):
+            return action.help
+        return super()._get_help_string(action)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> Any:  # one line, no usage dump
+        raise CkilError(f"{self.prog}: {message}")
+
+
+def _emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
+    if getattr(args, "json", False):
+        print(json.dumps(payload, default=_json_default))
+    else:
+        print(text)
+
+
+def _json_default(o: Any) -> Any:
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
+
+
+def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
+    cells = [list(map(str, header))] + [[str(c) for c in r] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- algorithm options
+def _parse_field_value(f: dataclasses.Field[Any]) -> Callable[[str], Any]:
+    default = f.default
+    if isinstance(default, tuple):
+
+        def parse_tuple(s: str) -> tuple[Any, ...]:
+            parts = [p for p in s.replace(" ", "").split(",") if p]
+            try:
+                return tuple(int(p) for p in parts)
+            except ValueError:
+                raise argparse.ArgumentTypeError(
+                    f"expected a comma-separated list of integers, got {s!r}"
+                ) from None
+
+        return parse_tuple
+    if isinstance(default, bool):
+        return str
+    if isinstance(default, int):
+        return int
+    if isinstance(default, float):
+        return float
+
+    def parse_any(s: str) -> Any:
+        if s.lower() in ("none", "null"):
+            return None
+        try:
+            return float(s)
+        except ValueError:
+            return s
+
+    return str if isinstance(default, str) else parse_any
+
+
+def _add_algo_options(p: argparse.ArgumentParser, algo: str) -> list[str]:
+    from ckil.algorithms.base import get_learner_class
+
+    cls = get_learner_class(algo)
+    g = p.add_argument_group(f"options of --algo {cls.name} (defaults shown)")
+    names = []
+    for f in dataclasses.fields(cls.Config):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        help_ = f"{f.metadata.get('help', '')} (default: {shown})"
+        if f.metadata.get("choices"):
+            help_ += f"; one of {', '.join(map(str, f.metadata['choices']))}"
+        if isinstance(default, bool):
+            g.add_argument(
+                flag,
+                dest=f"algo_{f.name}",
+                action=argparse.BooleanOptionalAction,
+                default=None,
+                help=help_,
+            )
+        else:
+            g.add_argument(
+                flag,
+                dest=f"algo_{f.name}",
+                type=_parse_field_value(f),
+                default=None,
+                metavar="V",
+                help=help_,
+            )
+        names.append(f.name)
+    if cls.presets:
+        g.description = "presets: " + ", ".join(sorted(cls.presets))
+    return names
+
+
+# ------------------------------------------------------------------------ commands
+def cmd_collect(args: argparse.Namespace) -> int:
+    from ckil.data import save_dataset
+    from ckil.experts import collect
+
+    ds = collect(
+        args.env,
+        args.expert,
+        args.episodes,
+        args.seed,
+        epsilon=args.epsilon,
+        deterministic=not args.sample,
+        n_envs=args.n_envs,
+        progress=not args.no_progress,
+    )
+    path = save_dataset(ds, args.out)
+    s = ds.summary()
+    text = (
+        f"wrote {path}: {s['episodes']} episodes, {s['steps']} steps of {s['env_id']} "
+        f"from expert {args.expert}; return {s.get('mean_return', float('nan')):.1f} ± "
+        f"{s.get('std_return', float('nan')):.1f}, mean length {s['mean_length']:.1f}"
+    )
+    _emit(args, {"path": str(path), **s}, text)
+    return 0
+
+
+def _training_data(args: argparse.Namespace, ds: Any) -> Any:
+    from ckil.data import to_transitions
+
+    if args.stride == 1:
+        return ds
+    offset: int | str = "random" if args.offset == "random" else int(args.offset)
+    return to_transitions(ds, stride=args.stride, offset=offset, seed=args.seed_offset)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from ckil.algorithms.base import config_to_dict, get_learner_class, make_learner
+    from ckil.data import load_dataset
+
+    get_learner_class(args.algo)  # an unknown algorithm is reported before any loading
+    ds = load_dataset(args.data)
+    overrides: dict[str, Any] = {}
+    if args.config:
+        overrides.update(json.loads(Path(args.config).read_text()))
+    for name in args.algo_fields:
+        v = getattr(args, f"algo_{name}")
+        if v is not None:
+            overrides[name] = v
+    learner = make_learner(args.algo, preset=args.preset, **overrides)
+    result = learner.fit(_training_data(args, ds), progress=not args.no_progress)
+    path = result.policy.save(args.out)
+    if args.log:
+        Path(args.log).write_text(json.dumps(result.log.to_dict(), default=_json_default))
+    last = result.log.last()
+    terms = ", ".join(f"{k}={v:.4g}" for k, v in last.items() if k != "step")
+    text = f"trained {learner.name} on {ds.n_steps} steps in {result.wall_time_s:.1f}s -> {path}\nfinal log: {terms}"
+    _emit(
+        args,
+        {
+            "path": str(path),
+            "algo": learner.name,
+            "config": config_to_dict(learner.config),
+            "wall_time_s": result.wall_time_s,
+            "final_log": last,
+        },
+        text,
+    )
+    return 0
+
+
+def _load_policy_arg(args: argparse.Namespace) -> tuple[Any, str]:
+    from ckil.experts import get_expert
+    from ckil.policies import load_policy
+
+    if args.policy and args.expert:
+        raise CkilError("give either --policy or --expert, not both")
+    if args.expert:
+        return get_expert(args.expert, args.env), f"expert {args.expert}"
+    if not args.policy:
+        raise CkilError("evaluate needs --policy FILE or --expert NAME")
+    return load_policy(args.policy), str(args.policy)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from ckil.envs import make_env
+    from ckil.evaluation import evaluate
+
+    policy, label = _load_policy_arg(args)
+    env = make_env(args.env)
+    try:
+        obs_dim = getattr(policy, "obs_dim", None)
+        import numpy as np
+
+        d = int(np.prod(env.observation_space.shape))
+        n = int(getattr(env.action_space, "n", -1))
+        if obs_dim is not None and obs_dim != d:
+            raise CkilError(
+                f"{label} takes {obs_dim}-dimensional observations but {args.env} has {d}"
+            )
+        if policy.n_actions != n:
+            raise CkilError(f"{label} has {policy.n_actions} actions but {args.env} has {n}")
+    finally:
+        env.close()
+    r = evaluate(
+        policy,
+        args.env,
+        args.episodes,
+        args.seed,
+        n_envs=args.n_envs,
+        deterministic=not args.sample,
+        variant=args.variant,
+        progress=not args.no_progress,
+    )
+    text = (
+        f"{label} on {r.env_id} ({r.variant}): mean return {r.mean:.2f} ± {r.std:.2f} "
+        f"over {r.n_episodes} episodes (seeds {r.seed}..{r.seed + r.n_episodes - 1})"
+    )
+    _emit(args, r.to_dict(), text)
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    import ckil
+    from ckil.algorithms import available_algorithms
+    from ckil.envs import ENV_IDS
+
+    if not args.file:
+        payload = {
+            "ckil_version": ckil.__version__,
+            "algorithms": available_algorithms(),
+            "environments": list(ENV_IDS),
+        }
+        text = (
+            f"ckil {ckil.__version__}\nalgorithms: {', '.join(payload['algorithms'])}\n"
+            f"environments: {', '.join(ENV_IDS)}"
+        )
+        _emit(args, payload, text)
+        return 0
+    path = Path(args.file)
+    if not path.exists():
+        raise FileNotFoundError(f"file not found: {path}")
+    if path.suffix == ".npz":
+        from ckil.data import load_dataset
+
+        s = load_dataset(path).summary()
+        _emit(args, s, "\n".join(f"{k}: {v}" for k, v in s.items()))
+    else:
+        from ckil.policies import read_policy_header
+
+        h = read_policy_header(path)
+        _emit(args, h, json.dumps(h, indent=2))
+    return 0
+
+
+def cmd_quickstart(args: argparse.Namespace) -> int:
+    from ckil.quickstart import run_quickstart
+
+    res = run_quickstart(
+        args.out,
+        episodes=args.episodes,
+        eval_episodes=args.eval_episodes,
+        algo=args.algo,
+        seed=args.seed,
+        progress=not args.no_progress,
+    )
+    rows = [(r["name"], f"{r['mean']:.1f}", f"{r['std']:.1f}") for r in res["rows"]]
+    text = (
+        _table(rows, ["policy", "mean return", "std"])
+        + f"\n\n{args.algo} trained on {args.episodes} CartPole-v1 episodes in {res['train_s']:.1f}s; "
+        f"evaluated on {args.eval_episodes} episodes.\nplot: {res['plot']}\npolicy: {res['policy']}"
+    )
+    _emit(args, res, text)
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
+    p = _Parser(prog="ckil", description="Strictly batch imitation learning (CKIL and baselines).")
+    from ckil import __version__
+
+    p.add_argument("--version", action="version", version=f"ckil {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def common(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+        sp.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+    fmt = _HelpFormatter
+    c = sub.add_parser(
+        "collect", help="record expert demonstrations to a .npz file", formatter_class=fmt
+    )
+    c.add_argument(
+        "--env",
+        required=True,
+        help="environment id or alias (cartpole, acrobot, lunarlander, mountaincar)",
+    )
+    c.add_argument(
+        "--expert", default="heuristic", help="heuristic | random | sb3:[algo:]PATH | policy:PATH"
+    )
+    c.add_argument("--episodes", type=int, default=10, help="number of episodes")
+    c.add_argument("--seed", type=int, default=0, help="episode i resets with seed SEED+i")
+    c.add_argument(
+        "--epsilon",
+        type=float,
+        default=0.0,
+        help="probability of replacing an action by a random one",
+    )
+    c.add_argument(
+        "--sample",
+        action="store_true",
+        help="sample the expert's actions instead of taking its argmax",
+    )
+    c.add_argument("--n-envs", type=int, default=16, help="parallel environments")
+    c.add_argument("--out", required=True, help="output .npz path")
+    common(c)
+    c.set_defaults(func=cmd_collect)
+
+    t = sub.add_parser(
+        "train",
+        help="train a policy on a .npz dataset (add --algo NAME --help for its options)",
+        formatter_class=fmt,
+    )
+    t.add_argument("--algo", required=True, help="algorithm name (ckil info lists them)")
+    t.add_argument("--data", required=True, help="dataset .npz written by ckil collect")
+    t.add_argument("--out", required=True, help="output policy file (.safetensors)")
+    t.add_argument("--preset", default=None, help="named preset of the algorithm, e.g. paper")
+    t.add_argument(
+        "--config", default=None, help="JSON file of algorithm options (flags override it)"
+    )
+    t.add_argument(
+        "--stride", type=int, default=1, help="keep every STRIDE-th transition of each episode"
+    )
+    t.add_argument("--offset", default="0", help="subsampling offset: an integer or 'random'")
+    t.add_argument("--seed-offset", type=int, default=0, help="seed for --offset random")
+    t.add_argument("--log", default=None, help="write the training log (JSON) here")
+    common(t)
+    algo = _scan_flag(argv, "--algo")
+    fields: list[str] = []
+    if algo:
+        try:
+            fields = _add_algo_options(t, algo)
+        except CkilError:
+            fields = []  # reported when the command runs
+    t.set_defaults(func=cmd_train, algo_fields=fields)
+
+    e = sub.add_parser("evaluate", help="roll out a saved policy or an expert", formatter_class=fmt)
+    e.add_argument("--policy", default=None, help="policy file written by ckil train")
+    e.add_argument(
+        "--expert", default=None, help="evaluate an expert instead (heuristic, random, sb3:PATH)"
+    )
+    e.add_argument("--env", required=True, help="environment id or alias")
+    e.add_argument("--episodes", type=int, default=300, help="number of evaluation episodes")
+    e.add_argument("--seed", type=int, default=10_000, help="episode i resets with seed SEED+i")
+    e.add_argument(
+        "--variant",
+        default="normal",
+        help="normal | start_shift (LunarLander, the paper's Table 2)",
+    )
+    e.add_argument(
+        "--sample", action="store_true", help="sample actions instead of taking the argmax"
+    )
+    e.add_argument("--n-envs", type=int, default=16, help="parallel environments")
+    common(e)
+    e.set_defaults(func=cmd_evaluate)
+
+    i = sub.add_parser(
+        "info",
+        help="versions, algorithms and environments; or describe a .npz / policy file",
+        formatter_class=fmt,
+    )
+    i.add_argument(
+        "file", nargs="?", default=None, help="dataset (.npz) or policy (.safetensors) to describe"
+    )
+    common(i)
+    i.set_defaults(func=cmd_info)
+
+    q = sub.add_parser(
+        "quickstart",
+        help="collect CartPole demos, train, evaluate, plot (a few minutes)",
+        formatter_class=fmt,
+    )
+    q.add_argument("--out", default="ckil-quickstart", help="output folder")
+    q.add_argument("--algo", default="bc", help="algorithm to train")
+    q.add_argument("--episodes", type=int, default=3, help="expert demonstration episodes")
+    q.add_argument("--eval-episodes", type=int, default=100, help="evaluation episodes per policy")
+    q.add_argument("--seed", type=int, default=0, help="seed for collection and training")
+    common(q)
+    q.set_defaults(func=cmd_quickstart)
+    for module in _EXTRA_COMMANDS:
+        importlib.import_module(module).add_commands(sub, common, fmt)
+    return p
+
+
+def _scan_flag(argv: Sequence[str], flag: str) -> str | None:
+    for k, a in enumerate(argv):
+        if a == flag and k + 1 < len(argv):
+            return argv[k + 1]
+        if a.startswith(flag + "="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = build_parser(argv).parse_args(argv)
+        return int(args.func(args))
+    except (CkilError, FileNotFoundError, json.JSONDecodeError) as err:
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        print(f"ckil: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("ckil: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

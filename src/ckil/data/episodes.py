@@ -1,0 +1,374 @@
+"""Frozen, validated demonstration types: :class:`Episode` and :class:`Dataset`.
+
+Shapes (``d`` is the flattened observation dimension, ``T`` the number of steps):
+
+* ``Episode.observations``: ``(T + 1, d)`` float64, row ``t`` is s_t and the last row is the
+  observation after the final action (the final observation).
+* ``Episode.actions``: ``(T,)`` int64, a_t in ``[0, n_actions)``.
+* ``Episode.rewards``: ``(T,)`` float64 or ``None``; kept only for reporting, never used by a
+  learner.
+* ``Episode.terminated``: the episode ended in a true terminal state (Gymnasium
+  ``terminated``).
+* ``Episode.truncated``: the episode was cut by a time limit or by the end of the recording
+  (Gymnasium ``truncated``). A truncated end is *not* a terminal state.
+
+All arrays are copied on construction and made read-only, so a dataset can be shared
+between learners without one corrupting another's data.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ckil.errors import DataError
+
+__all__ = ["Dataset", "Episode", "from_arrays"]
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Episode:
+    """One demonstration episode. See the module docstring for the shape of every field."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray | None = None
+    terminated: bool = False
+    truncated: bool = False
+
+    def __post_init__(self) -> None:
+        obs = np.asarray(self.observations)
+        if obs.ndim == 1:
+            obs = obs[:, None]
+        elif obs.ndim > 2:
+            obs = obs.reshape(obs.shape[0], -1)
+        if obs.ndim != 2:
+            raise DataError(f"observations must be a 2-D array (T+1, d), got shape {obs.shape}")
+        if not np.issubdtype(obs.dtype, np.number) or np.issubdtype(obs.dtype, np.complexfloating):
+            raise DataError(f"observations must be real numbers, got dtype {obs.dtype}")
+        obs = obs.astype(np.float64)
+        acts = np.asarray(self.actions)
+        if acts.ndim != 1:
+            raise DataError(f"actions must be a 1-D array (T,), got shape {acts.shape}")
+        if acts.size and not np.issubdtype(acts.dtype, np.integer):
+            if (
+                np.issubdtype(acts.dtype, np.floating)
+                and np.all(np.isfinite(acts))
+                and np.all(acts == np.round(acts))
+            ):
+                acts = acts.astype(np.int64)
+            else:
+                raise DataError(f"actions must be integers, got dtype {acts.dtype}")
+        acts = acts.astype(np.int64)
+        if acts.shape[0] == 0:
+            raise DataError("episode is empty: it has no actions")
+        if obs.shape[0] != acts.shape[0] + 1:
+            raise DataError(
+                f"length mismatch: {obs.shape[0]} observations for {acts.shape[0]} actions "
+                "(an episode holds T+1 observations, including the final one, for T actions)"
+            )
+        bad = ~np.isfinite(obs)
+        if bad.any():
+            step = int(np.argwhere(bad)[0][0])
+            raise DataError(f"observations contain NaN or inf (first at step {step})")
+        if np.any(acts < 0):
+            raise DataError(f"actions must be >= 0, got {int(acts.min())}")
+        rew = self.rewards
+        if rew is not None:
+            rew = np.asarray(rew, dtype=np.float64)
+            if rew.shape != acts.shape:
+                raise DataError(
+                    f"length mismatch: rewards has shape {rew.shape}, actions has {acts.shape}"
+                )
+            if not np.all(np.isfinite(rew)):
+                raise DataError("rewards contain NaN or inf")
+            rew = _readonly(rew)
+        if bool(self.terminated) and bool(self.truncated):
+            # Gymnasium allows both; the terminal state wins (it is the stronger fact).
+            object.__setattr__(self, "truncated", False)
+        object.__setattr__(self, "observations", _readonly(obs))
+        object.__setattr__(self, "actions", _readonly(acts))
+        object.__setattr__(self, "rewards", rew)
+        object.__setattr__(self, "terminated", bool(self.terminated))
+        object.__setattr__(self, "truncated", bool(self.truncated))
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.observations.shape[1])
+
+    @property
+    def total_reward(self) -> float | None:
+        return None if self.rewards is None else float(self.rewards.sum())
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset:
+    """Expert episodes plus the spaces they live in.
+
+    Attributes:
+        episodes: tuple of :class:`Episode`, at least one.
+        n_actions: size of the discrete action space; every action is in ``[0, n_actions)``.
+        obs_dim: observation dimension ``d`` (observations are flattened).
+        env_id: Gymnasium id of the environment the data came from, or ``None``.
+        metadata: free-form JSON-serialisable provenance (expert, seed, ...).
+    """
+
+    episodes: tuple[Episode, ...]
+    n_actions: int
+    obs_dim: int = -1
+    env_id: str | None = None
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        eps = tuple(self.episodes)
+        if not eps:
+            raise DataError("dataset has no episodes")
+        checked = []
+        for i, ep in enumerate(eps):
+            if not isinstance(ep, Episode):
+                raise DataError(f"episode {i}: expected an Episode, got {type(ep).__name__}")
+            checked.append(ep)
+        if int(self.n_actions) < 1:
+            raise DataError(f"n_actions must be >= 1, got {self.n_actions}")
+        d0 = eps[0].obs_dim
+        if self.obs_dim not in (-1, d0):
+            raise DataError(
+                f"episode 0: observation dimension {d0} differs from obs_dim {self.obs_dim}"
+            )
+        for i, ep in enumerate(eps):
+            if ep.obs_dim != d0:
+                raise DataError(
+                    f"episode {i}: field 'observations' has dimension {ep.obs_dim}, "
+                    f"but episode 0 has {d0}"
+                )
+            hi = int(ep.actions.max())
+            if hi >= int(self.n_actions):
+                step = int(np.argmax(ep.actions >= int(self.n_actions)))
+                raise DataError(
+                    f"episode {i}: field 'actions' has value {hi} at step {step}, "
+                    f"out of range for {self.n_actions} actions"
+                )
+        object.__setattr__(self, "episodes", eps)
+        object.__setattr__(self, "n_actions", int(self.n_actions))
+        object.__setattr__(self, "obs_dim", int(d0))
+        object.__setattr__(self, "metadata", dict(self.metadata))
+
+    # ------------------------------------------------------------------ views
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def __iter__(self) -> Iterator[Episode]:
+        return iter(self.episodes)
+
+    def __getitem__(self, i: int) -> Episode:
+        return self.episodes[i]
+
+    @property
+    def n_steps(self) -> int:
+        """Total number of (s, a) steps over all episodes."""
+        return sum(len(ep) for ep in self.episodes)
+
+    def all_states_actions(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every (s_t, a_t) pair, concatenated: shapes ``(n_steps, d)`` and ``(n_steps,)``."""
+        s = np.concatenate([ep.observations[:-1] for ep in self.episodes])
+        a = np.concatenate([ep.actions for ep in self.episodes])
+        return s, a
+
+    def returns(self) -> np.ndarray | None:
+        """Per-episode total reward, or ``None`` if any episode has no rewards."""
+        if any(ep.rewards is None for ep in self.episodes):
+            return None
+        return np.array([ep.total_reward for ep in self.episodes])
+
+    def summary(self) -> dict[str, Any]:
+        lengths = np.array([len(ep) for ep in self.episodes])
+        out: dict[str, Any] = {
+            "env_id": self.env_id,
+            "episodes": len(self),
+            "steps": int(lengths.sum()),
+            "obs_dim": self.obs_dim,
+            "n_actions": self.n_actions,
+            "mean_length": float(lengths.mean()),
+            "terminated": int(sum(ep.terminated for ep in self.episodes)),
+            "truncated": int(sum(ep.truncated for ep in self.episodes)),
+        }
+        r = self.returns()
+        if r is not None:
+            out["mean_return"] = float(r.mean())
+            out["std_return"] = float(r.std())
+        return out
+
+    # ---------------------------------------------------------------- selection
+    def subset(self, indices: Sequence[int]) -> Dataset:
+        """A dataset of the episodes at ``indices`` (in that order)."""
+        idx = [int(i) for i in indices]
+        return Dataset(
+            tuple(self.episodes[i] for i in idx),
+            self.n_actions,
+            self.obs_dim,
+            self.env_id,
+            {**self.metadata, "subset_of": len(self), "subset_indices": idx},
+        )
+
+    def sample_episodes(self, k: int, seed: int | np.random.Generator) -> Dataset:
+        """Draw ``k`` distinct episodes uniformly, deterministically given ``seed``."""
+        if not 1 <= k <= len(self):
+            raise DataError(f"cannot draw {k} episodes from a pool of {len(self)}")
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        idx = np.sort(rng.choice(len(self), size=k, replace=False))
+        return self.subset(idx.tolist())
+
+    # ------------------------------------------------------------------ checks
+    def check_env(self, env: Any) -> None:
+        """Raise :class:`DataError` unless ``env``'s spaces match this dataset's."""
+        import gymnasium as gym
+
+        obs_space = (
+            env.single_observation_space
+            if hasattr(env, "single_observation_space")
+            else env.observation_space
+        )
+        act_space = (
+            env.single_action_space if hasattr(env, "single_action_space") else env.action_space
+        )
+        name = getattr(getattr(env, "spec", None), "id", None) or type(env).__name__
+        if not isinstance(act_space, gym.spaces.Discrete):
+            raise DataError(f"environment {name} has a non-discrete action space {act_space}")
+        if int(act_space.n) != self.n_actions:
+            raise DataError(
+                f"dataset has {self.n_actions} actions but environment {name} has {int(act_space.n)}"
+            )
+        d = int(np.prod(obs_space.shape)) if obs_space.shape else 1
+        if d != self.obs_dim:
+            raise DataError(
+                f"dataset observations have dimension {self.obs_dim} but environment {name} has {d}"
+            )
+
+
+def _boundaries_from_flags(ends: np.ndarray) -> list[tuple[int, int]]:
+    """Turn per-step end flags into [start, stop) ranges of steps."""
+    out = []
+    start = 0
+    for t in np.flatnonzero(ends):
+        out.append((start, int(t) + 1))
+        start = int(t) + 1
+    if start < ends.shape[0]:
+        out.append((start, int(ends.shape[0])))
+    return out
+
+
+def from_arrays(
+    observations: Any,
+    actions: Any,
+    *,
+    terminated: Any = None,
+    truncated: Any = None,
+    episode_lengths: Any = None,
+    next_observations: Any = None,
+    rewards: Any = None,
+    n_actions: int | None = None,
+    env_id: str | None = None,
+    metadata: dict[str, Any] | None = None,
+) -> Dataset:
+    """Build a :class:`Dataset` from flat arrays in one call, with no environment.
+
+    Args:
+        observations: ``(N, d)`` observations aligned with ``actions``; or ``(N + E, d)`` where
+            each of the ``E`` episodes also contributes its final observation (the layout
+            ``ckil``'s own ``.npz`` uses).
+        actions: ``(N,)`` integer actions.
+        terminated: ``(N,)`` flags, true where the step ended in a terminal state.
+        truncated: ``(N,)`` flags, true where the step was cut by a time limit.
+            Episode boundaries are where either flag is set. Steps after the last flag form a
+            final episode treated as truncated (the recording stopped).
+        episode_lengths: ``(E,)`` numbers of actions per episode, an alternative to the flags.
+            Without flags, every episode counts as truncated (not terminal).
+        next_observations: ``(N, d)`` s_{t+1} for each step. Needed when ``observations`` has
+            only ``N`` rows, because the final observation of each episode is otherwise unknown.
+        rewards: optional ``(N,)`` rewards, kept only for reporting.
+        n_actions: size of the action space; inferred as ``max(actions) + 1`` if omitted.
+        env_id: Gymnasium id the data came from, if known.
+    """
+    obs = np.asarray(observations)
+    if obs.ndim == 1:
+        obs = obs[:, None]
+    obs = obs.reshape(obs.shape[0], -1)
+    acts = np.asarray(actions)
+    if acts.ndim != 1:
+        raise DataError(f"actions must be a 1-D array, got shape {acts.shape}")
+    n = acts.shape[0]
+    if n == 0:
+        raise DataError("actions is empty")
+    term = np.zeros(n, bool) if terminated is None else np.asarray(terminated, bool).reshape(-1)
+    trunc = np.zeros(n, bool) if truncated is None else np.asarray(truncated, bool).reshape(-1)
+    for nm, arr in (("terminated", term), ("truncated", trunc)):
+        if arr.shape[0] != n:
+            raise DataError(f"length mismatch: {nm} has {arr.shape[0]} entries, actions has {n}")
+    if episode_lengths is not None:
+        lengths = np.asarray(episode_lengths, dtype=np.int64).reshape(-1)
+        if np.any(lengths <= 0):
+            raise DataError("episode_lengths must all be positive (an episode cannot be empty)")
+        if int(lengths.sum()) != n:
+            raise DataError(
+                f"length mismatch: episode_lengths sum to {int(lengths.sum())}, actions has {n}"
+            )
+        stops = np.cumsum(lengths)
+        ranges = [(int(b - ln), int(b)) for b, ln in zip(stops, lengths)]
+    else:
+        ranges = _boundaries_from_flags(term | trunc)
+    n_eps = len(ranges)
+    rew = None if rewards is None else np.asarray(rewards, dtype=np.float64).reshape(-1)
+    if rew is not None and rew.shape[0] != n:
+        raise DataError(f"length mismatch: rewards has {rew.shape[0]} entries, actions has {n}")
+    nxt = None if next_observations is None else np.asarray(next_observations)
+    if nxt is not None:
+        nxt = nxt.reshape(nxt.shape[0], -1)
+        if nxt.shape[0] != n:
+            raise DataError(
+                f"length mismatch: next_observations has {nxt.shape[0]} rows, actions has {n}"
+            )
+    with_final = obs.shape[0] == n + n_eps
+    if nxt is None and not with_final:
+        if obs.shape[0] == n:
+            raise DataError(
+                f"observations has {n} rows for {n} actions, so the final observation of each "
+                "episode is missing: pass next_observations, or observations with one extra row "
+                "per episode"
+            )
+        raise DataError(
+            f"length mismatch: observations has {obs.shape[0]} rows; expected {n} (with "
+            f"next_observations) or {n + n_eps} ({n} steps plus one final row per episode)"
+        )
+    if nxt is not None and obs.shape[0] != n:
+        raise DataError(f"length mismatch: observations has {obs.shape[0]} rows, actions has {n}")
+    episodes = []
+    for e, (a, b) in enumerate(ranges):
+        if with_final and nxt is None:
+            o = obs[a + e : b + e + 1]
+        else:
+            assert nxt is not None
+            o = np.concatenate([obs[a:b], nxt[b - 1 : b]])
+        last = b - 1
+        is_term = bool(term[last])
+        is_trunc = bool(trunc[last]) or not is_term
+        try:
+            episodes.append(
+                Episode(o, acts[a:b], None if rew is None else rew[a:b], is_term, is_trunc)
+            )
+        except DataError as err:
+            raise DataError(f"episode {e}: {err}") from None
+    if n_actions is None:
+        n_actions = int(max(int(np.max(ep.actions)) for ep in episodes)) + 1
+    return Dataset(tuple(episodes), int(n_actions), -1, env_id, dict(metadata or {}))

@@ -1,0 +1,23 @@
+"""Exceptions raised for user errors. The CLI turns each into one line on stderr."""
+
+from __future__ import annotations
+
+
+class CkilError(Exception):
+    """Base class of every error ckil raises on bad input or a failed run."""
+
+
+class DataError(CkilError, ValueError):
+    """A dataset or episode is malformed (NaN, bad action, length mismatch, ...)."""
+
+
+class FormatError(CkilError, ValueError):
+    """A file is not in the expected format or has an unsupported format version."""
+
+
+class ConfigError(CkilError, ValueError):
+    """A configuration value is invalid (unknown key, wrong type, out of range)."""
+
+
+class DivergenceError(CkilError, RuntimeError):
+    """Training produced a non-finite value; the message names the term that blew up."""

@@ -1,0 +1,283 @@
+"""Vectorised rollouts, evaluation metrics and reference returns.
+
+Episode ``i`` of a rollout with base seed ``seed`` always resets its environment with seed
+``seed + i`` and, for stochastic action choice or epsilon-perturbation, draws from its own
+generator ``np.random.default_rng([seed, i])``. Results therefore do not depend on the number
+of parallel environments: ``n_envs`` changes speed, never numbers.
+
+Rollouts run on a Gymnasium ``SyncVectorEnv`` with autoreset disabled; finished slots are
+reset (with the next episode's seed) through ``reset_mask``, and the policy is queried once
+per step for the whole batch of live environments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ckil.envs.registry import make_env, resolve_env_id
+from ckil.errors import CkilError
+
+__all__ = ["EvalResult", "evaluate", "evaluate_sequential", "random_return", "rollout"]
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Returns of ``n_episodes`` evaluation episodes (episode ``i`` used seed ``seed + i``)."""
+
+    env_id: str
+    variant: str
+    seed: int
+    returns: np.ndarray
+    lengths: np.ndarray
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+    @property
+    def std(self) -> float:
+        return float(np.std(self.returns))
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.returns.shape[0])
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["returns"] = [float(r) for r in self.returns]
+        d["lengths"] = [int(x) for x in self.lengths]
+        d["mean"] = self.mean
+        d["std"] = self.std
+        d["n_episodes"] = self.n_episodes
+        return d
+
+
+def _choose(
+    policy: Any,
+    obs: np.ndarray,
+    slots: np.ndarray,
+    rngs: list[np.random.Generator | None],
+    deterministic: bool,
+    epsilon: float,
+    n_actions: int,
+) -> np.ndarray:
+    from ckil.policies import sample_actions
+
+    x = obs[slots]
+    if deterministic:
+        acts = np.asarray(policy.predict(x, deterministic=True), dtype=np.int64).reshape(-1)
+    else:
+        probs = np.asarray(policy.action_probabilities(x), dtype=np.float64)
+        acts = np.empty(len(slots), np.int64)
+        for j, k in enumerate(slots):
+            acts[j] = sample_actions(probs[j : j + 1], rngs[k])[0]
+    if epsilon > 0:
+        for j, k in enumerate(slots):
+            rng = rngs[k]
+            assert rng is not None
+            if rng.random() < epsilon:
+                acts[j] = rng.integers(n_actions)
+    return acts
+
+
+def rollout(
+    env_id: str,
+    policy: Any,
+    n_episodes: int,
+    seed: int = 0,
+    *,
+    n_envs: int = 16,
+    deterministic: bool = True,
+    epsilon: float = 0.0,
+    variant: str = "normal",
+    record: bool = False,
+    progress: bool = False,
+    desc: str = "rollout",
+) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]] | None]:
+    """Run ``n_episodes`` episodes of ``policy``; return (returns, lengths, recorded episodes).
+
+    With ``record=True`` each episode is also returned as a dict of arrays ``observations``
+    (T+1, d), ``actions`` (T,), ``rewards`` (T,) and the ``terminated``/``truncated`` flags.
+    """
+    import gymnasium as gym
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    from ckil.progress import progress_bar
+
+    if n_episodes < 1:
+        raise CkilError(f"n_episodes must be >= 1, got {n_episodes}")
+    if not 0.0 <= epsilon <= 1.0:
+        raise CkilError(f"epsilon must be in [0, 1], got {epsilon}")
+    env_id = resolve_env_id(env_id)
+    k = max(1, min(int(n_envs), n_episodes))
+    venv = SyncVectorEnv(
+        [(lambda: make_env(env_id, variant)) for _ in range(k)],
+        autoreset_mode=AutoresetMode.DISABLED,
+    )
+    try:
+        act_space = venv.single_action_space
+        if not isinstance(act_space, gym.spaces.Discrete):
+            raise CkilError(f"{env_id} has a non-discrete action space")
+        n_actions = int(act_space.n)
+        pol_n = getattr(policy, "n_actions", n_actions)
+        if int(pol_n) != n_actions:
+            raise CkilError(f"policy has {pol_n} actions but {env_id} has {n_actions}")
+        need_rng = (not deterministic) or epsilon > 0
+        episode_of = np.full(k, -1, np.int64)  # which episode each slot is running
+        rngs: list[np.random.Generator | None] = [None] * k
+        returns = np.zeros(n_episodes)
+        lengths = np.zeros(n_episodes, np.int64)
+        traces: list[dict[str, Any]] | None = [None] * n_episodes if record else None  # type: ignore[list-item]
+        buf: list[dict[str, list[Any]]] = [dict(o=[], a=[], r=[]) for _ in range(k)]
+        seeds: list[int | None] = [seed + i for i in range(k)]
+        obs, _ = venv.reset(seed=seeds)
+        obs = np.asarray(obs, dtype=np.float64).reshape(k, -1)
+        next_ep = 0
+        for s in range(k):
+            episode_of[s] = next_ep
+            rngs[s] = np.random.default_rng([seed, next_ep]) if need_rng else None
+            next_ep += 1
+        if record:
+            for s in range(k):
+                buf[s]["o"].append(obs[s].copy())
+        done_count = 0
+        bar = progress_bar(total=n_episodes, desc=desc, disable=not progress, unit="ep")
+        while done_count < n_episodes:
+            live = np.flatnonzero(episode_of >= 0)
+            acts = np.zeros(k, np.int64)
+            acts[live] = _choose(policy, obs, live, rngs, deterministic, epsilon, n_actions)
+            obs2, rew, term, trunc, _ = venv.step(acts)
+            obs2 = np.asarray(obs2, dtype=np.float64).reshape(k, -1)
+            finished: list[int] = []
+            for s in live.tolist():
+                e = int(episode_of[s])
+                returns[e] += float(rew[s])
+                lengths[e] += 1
+                if record:
+                    buf[s]["a"].append(int(acts[s]))
+                    buf[s]["r"].append(float(rew[s]))
+                    buf[s]["o"].append(obs2[s].copy())
+                if term[s] or trunc[s]:
+                    if record and traces is not None:
+                        traces[e] = {
+                            "observations": np.array(buf[s]["o"]),
+                            "actions": np.array(buf[s]["a"], np.int64),
+                            "rewards": np.array(buf[s]["r"]),
+                            "terminated": bool(term[s]),
+                            "truncated": bool(trunc[s]) and not bool(term[s]),
+                        }
+                        buf[s] = dict(o=[], a=[], r=[])
+                    finished.append(s)
+                    done_count += 1
+                    bar.update(1)
+            obs = obs2
+            idle_ended = [int(s) for s in np.flatnonzero((term | trunc) & (episode_of < 0))]
+            finished += idle_ended
+            if finished:
+                mask = np.zeros(k, bool)
+                reset_seeds: list[int | None] = [None] * k
+                for s in finished:
+                    s = int(s)
+                    if next_ep < n_episodes and s not in idle_ended:
+                        episode_of[s] = next_ep
+                        rngs[s] = np.random.default_rng([seed, next_ep]) if need_rng else None
+                        reset_seeds[s] = seed + next_ep
+                        mask[s] = True
+                        next_ep += 1
+                    else:
+                        # No episode left for this slot. Gymnasium's vector env steps every
+                        # slot, so the idle one is reset too; its results are ignored.
+                        episode_of[s] = -1
+                        mask[s] = True
+                if mask.any():
+                    o_reset, _ = venv.reset(seed=reset_seeds, options={"reset_mask": mask})
+                    o_reset = np.asarray(o_reset, dtype=np.float64).reshape(k, -1)
+                    obs = obs.copy()
+                    obs[mask] = o_reset[mask]
+                    if record:
+                        for s in np.flatnonzero(mask & (episode_of >= 0)).tolist():
+                            buf[s]["o"].append(obs[s].copy())
+        bar.close()
+    finally:
+        venv.close()
+    return returns, lengths, traces
+
+
+def evaluate(
+    policy: Any,
+    env_id: str,
+    n_episodes: int = 300,
+    seed: int = 10_000,
+    *,
+    n_envs: int = 16,
+    deterministic: bool = True,
+    variant: str = "normal",
+    progress: bool = False,
+) -> EvalResult:
+    """Mean, std and per-episode returns of ``policy`` over ``n_episodes`` seeded episodes.
+
+    The default base seed 10,000 keeps evaluation episodes apart from the collection seeds
+    ckil uses by default (0, 1, ...).
+    """
+    env_id = resolve_env_id(env_id)
+    r, ln, _ = rollout(
+        env_id,
+        policy,
+        n_episodes,
+        seed,
+        n_envs=n_envs,
+        deterministic=deterministic,
+        variant=variant,
+        progress=progress,
+        desc=f"evaluate {env_id}",
+    )
+    return EvalResult(env_id, variant, int(seed), r, ln)
+
+
+def evaluate_sequential(
+    policy: Any, env_id: str, n_episodes: int, seed: int = 10_000, variant: str = "normal"
+) -> EvalResult:
+    """One episode at a time, one policy call per step: the slow reference path.
+
+    It produces the same returns as :func:`evaluate` for a deterministic policy; it exists
+    for the throughput benchmark and as an independent check in the tests.
+    """
+    env_id = resolve_env_id(env_id)
+    env = make_env(env_id, variant)
+    returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, np.int64)
+    try:
+        for i in range(n_episodes):
+            obs, _ = env.reset(seed=seed + i)
+            done = False
+            while not done:
+                a = int(
+                    policy.predict(np.asarray(obs, np.float64).reshape(1, -1), deterministic=True)[
+                        0
+                    ]
+                )
+                obs, r, term, trunc, _ = env.step(a)
+                returns[i] += float(r)
+                lengths[i] += 1
+                done = bool(term or trunc)
+    finally:
+        env.close()
+    return EvalResult(env_id, variant, int(seed), returns, lengths)
+
+
+def random_return(
+    env_id: str, n_episodes: int = 100, seed: int = 10_000, variant: str = "normal"
+) -> EvalResult:
+    """Reference level of a uniformly random policy (seeded per episode)."""
+    from ckil.envs.registry import space_info
+    from ckil.policies import RandomPolicy
+
+    _, n_actions = space_info(env_id)
+    env_id = resolve_env_id(env_id)
+    r, ln, _ = rollout(
+        env_id, RandomPolicy(n_actions), n_episodes, seed, deterministic=False, variant=variant
+    )
+    return EvalResult(env_id, variant, int(seed), r, ln)

@@ -1,0 +1,3 @@
+import os
+
+os.environ.setdefault("CKIL_NO_PROGRESS", "1")
