@@ -46,6 +46,8 @@ class Transitions:
         timestep: ``(n,)`` t within the source episode.
         is_first: ``(n,)`` bool, t == 0 (s_t is an initial state).
         n_actions: size of the action space.
+        env_id: Gymnasium id of the source dataset, if known (used only by rules that depend
+            on the environment, such as the paper's bandwidth table).
     """
 
     states: np.ndarray
@@ -58,6 +60,7 @@ class Transitions:
     timestep: np.ndarray
     is_first: np.ndarray
     n_actions: int
+    env_id: str | None = None
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -79,7 +82,13 @@ class Transitions:
             self.timestep[mask],
             self.is_first[mask],
             self.n_actions,
+            self.env_id,
         )
+
+    @property
+    def n_episodes(self) -> int:
+        """Number of distinct source episodes (the paper's tau)."""
+        return int(np.unique(self.episode).shape[0])
 
     def quadruples(self) -> Transitions:
         """Only the (s, a, s', a') tuples: transitions whose next action is known."""
@@ -144,6 +153,7 @@ def to_transitions(
         timestep=cat["t"],
         is_first=cat["t"] == 0,
         n_actions=dataset.n_actions,
+        env_id=dataset.env_id,
     )
 
 
