@@ -1,0 +1,476 @@
+"""Conditional kernel density estimation of P-hat(s', a' | s, a) and T-hat(s' | s, a).
+
+The estimators are the paper's equation (9). With data tuples ``l = 1..n`` of
+(s_l, a_l, s'_l, a'_l)::
+
+    W_il   = K2((s_i, a_i), (s_l, a_l)) / sum_l' K2((s_i, a_i), (s_l', a_l'))
+    P-hat(s', a' | s_i, a_i) = sum_l K1((s', a'), (s'_l, a'_l)) W_il
+    T-hat(s'     | s_i, a_i) = sum_l K3(s', s'_l) W_il
+
+Balance statistics (ckil-notes section 1). For balance points j = (s'_j, a'_j) and
+conditioning points i = (s_i, a_i), both taken from the data::
+
+    P_ji = P-hat(s'_j, a'_j | s_i, a_i),   T_ji = T-hat(s'_j | s_i, a_i)
+    A_j = sum_i P_ji T_ji,   B_j = sum_i T_ji^2,   C_j = sum_i P_ji^2
+
+so that ``sum_j sum_i (P_ji - pi_j T_ji)^2 = sum_j (B_j pi_j^2 - 2 A_j pi_j + C_j)``.
+
+Balance points are either ``observed`` (j = each data tuple's (s'_l, a'_l)) or
+``all_actions`` (j = each data s'_l paired with every action).
+
+Backends
+--------
+``dense``
+    Exact kernel sums in float64 torch, computed in blocks of at most ``max_block`` matrix
+    entries, so memory is O(max_block) whatever n is (never an n x n x n array). Runs on
+    ``device`` ("cpu", "cuda", or "auto" = cuda when available).
+``neighbors``
+    Truncated kernels on a k-d tree (scipy.spatial.cKDTree): a state kernel value below
+    ``tol`` times its peak is set to 0, i.e. pairs farther apart than
+    ``sqrt(2 h ln(1/tol))`` are dropped; everything else is exact. Kernel matrices are sparse
+    and P, T = sparse products, so the cost is O(n k^2) for k neighbours. Effect of the
+    truncation (measured against the dense result in the tests): every statistic moves by at
+    most ~2 tol relative to its largest value, and B_j by ~4 tol pointwise; A_j for a point
+    whose A_j is itself negligible can change more in relative terms.
+``auto``
+    ``neighbors`` when there are more than 2,000 tuples and a sample of points has on
+    average fewer than 5% of the data inside the widest truncation radius; else ``dense``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ckil.density.kernels import ProductKernel
+from ckil.errors import CkilError, ConfigError, DataError
+
+__all__ = ["BalanceStatistics", "ConditionalKDE", "default_h3"]
+
+BACKENDS = ("auto", "dense", "neighbors")
+BALANCE_POINTS = ("observed", "all_actions")
+
+
+def default_h3(h1: float, state_dim: int, action_kernel: str) -> float:
+    """The paper's ``h3 = h1^((m+1)/m)`` when the action is a Gaussian coordinate (it equalises
+    |H1|^(-1/2) and |H3|^(-1/2)); ``h1`` for the indicator and Aitchison-Aitken kernels,
+    whose action factor adds no dimension, so that P-hat / T-hat is a conditional distribution."""
+    if action_kernel == "gaussian":
+        return float(h1 ** ((state_dim + 1) / state_dim))
+    return float(h1)
+
+
+@dataclass(frozen=True, eq=False)
+class BalanceStatistics:
+    """Sufficient statistics of the balance loss.
+
+    Attributes:
+        unique_states: ``(n_s, d)`` the distinct balance states s'.
+        state_index: ``(n_j,)`` row of ``unique_states`` for each balance point j.
+        actions: ``(n_j,)`` a'_j.
+        A, B, C: ``(n_j,)`` as in the module docstring.
+        n_cond: number of conditioning points i.
+        backend: the backend that computed them.
+        nnz: stored kernel entries (neighbors backend) or n_j * n_i (dense).
+    """
+
+    unique_states: np.ndarray
+    state_index: np.ndarray
+    actions: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    n_cond: int
+    backend: str
+    nnz: int = 0
+
+    @property
+    def pi_star(self) -> np.ndarray:
+        """The per-point unconstrained optimum A_j / B_j (NaN where B_j = 0)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.B > 0, self.A / np.where(self.B > 0, self.B, 1.0), np.nan)
+
+    def check_finite(self) -> None:
+        for name in ("A", "B", "C"):
+            v = getattr(self, name)
+            if not np.all(np.isfinite(v)):
+                raise CkilError(
+                    f"CKDE statistic {name} is not finite (inf/NaN in {int((~np.isfinite(v)).sum())} of "
+                    f"{v.size} points): the kernel normalising constants overflow float64; use a "
+                    "larger bandwidth or normalize_kernels=False"
+                )
+
+
+def _sqdist_t(x: Any, y: Any) -> Any:
+    """Squared Euclidean distances between rows (torch), clamped at 0."""
+    d = (x * x).sum(1)[:, None] + (y * y).sum(1)[None, :] - 2.0 * (x @ y.T)
+    return d.clamp_min_(0.0)
+
+
+class ConditionalKDE:
+    """Conditional KDE of P-hat and T-hat (equation (9)), scikit-learn style.
+
+    Args:
+        h1: bandwidth (variance, see :mod:`ckil.density.kernels`) of K1 on (s', a').
+        h2: bandwidth of K2 on (s, a); default ``h1``.
+        h3: bandwidth of K3 on s'; default :func:`default_h3`.
+        action_kernel: ``gaussian``, ``indicator`` or ``aitchison_aitken``.
+        normalize: keep the Gaussian normalising constants.
+        aa_lambda: smoothing of the Aitchison-Aitken kernel.
+        backend: ``auto``, ``dense`` or ``neighbors``.
+        tol: truncation tolerance of the neighbors backend (relative to the kernel peak).
+        device: torch device of the dense backend (``cpu``, ``cuda``, ``auto``).
+        max_block: largest number of entries of any block matrix of the dense backend.
+
+    ``fit`` stores the data; learned attributes end in ``_``.
+    """
+
+    def __init__(
+        self,
+        h1: float,
+        h2: float | None = None,
+        h3: float | None = None,
+        *,
+        action_kernel: str = "indicator",
+        normalize: bool = True,
+        aa_lambda: float = 0.1,
+        backend: str = "auto",
+        tol: float = 1e-12,
+        device: str = "cpu",
+        max_block: int = 1 << 22,
+    ) -> None:
+        self.h1 = h1
+        self.h2 = h2
+        self.h3 = h3
+        self.action_kernel = action_kernel
+        self.normalize = normalize
+        self.aa_lambda = aa_lambda
+        self.backend = backend
+        self.tol = tol
+        self.device = device
+        self.max_block = max_block
+
+    # ------------------------------------------------------------------- fit
+    def fit(
+        self,
+        states: np.ndarray,
+        actions: np.ndarray,
+        next_states: np.ndarray,
+        next_actions: np.ndarray,
+        n_actions: int | None = None,
+    ) -> ConditionalKDE:
+        s = np.asarray(states, np.float64)
+        s2 = np.asarray(next_states, np.float64)
+        a = np.asarray(actions, np.int64).reshape(-1)
+        a2 = np.asarray(next_actions, np.int64).reshape(-1)
+        if s.ndim != 2 or s2.shape != s.shape:
+            raise DataError(
+                f"states and next_states must both be (n, d); got {s.shape} and {s2.shape}"
+            )
+        n = s.shape[0]
+        if n == 0:
+            raise DataError("ConditionalKDE.fit needs at least one (s, a, s', a') tuple")
+        if a.shape[0] != n or a2.shape[0] != n:
+            raise DataError(
+                f"length mismatch: {n} states, {a.shape[0]} actions, {a2.shape[0]} next actions"
+            )
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(s2))):
+            raise DataError("states contain NaN or inf")
+        if np.any(a2 < 0):
+            raise DataError("next_actions contain -1: pass only tuples whose next action is known")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if not 0 < self.tol < 1:
+            raise ConfigError(f"tol must be in (0, 1), got {self.tol}")
+        c = int(n_actions) if n_actions is not None else int(max(a.max(), a2.max())) + 1
+        m = s.shape[1]
+        h1 = _positive("h1", self.h1)
+        h2 = _positive("h2", self.h2 if self.h2 is not None else h1)
+        h3 = _positive(
+            "h3", self.h3 if self.h3 is not None else default_h3(h1, m, self.action_kernel)
+        )
+        kw = dict(state_dim=m, n_actions=c, normalize=self.normalize, aa_lambda=self.aa_lambda)
+        self.k1_ = ProductKernel(h1, action=self.action_kernel, **kw)  # type: ignore[arg-type]
+        self.k2_ = ProductKernel(h2, action=self.action_kernel, **kw)  # type: ignore[arg-type]
+        self.k3_ = ProductKernel(h3, action=None, **kw)  # type: ignore[arg-type]
+        self.h1_, self.h2_, self.h3_ = h1, h2, h3
+        self.states_, self.actions_, self.next_states_, self.next_actions_ = s, a, s2, a2
+        self.n_actions_ = c
+        self.n_ = n
+        return self
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "n_"):
+            raise CkilError("ConditionalKDE is not fitted yet; call fit first")
+
+    # ------------------------------------------------------------- pointwise
+    def _log_w_rows(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """log W for query rows (q, n), numpy, dense."""
+        d = _sqdist_np(s, self.states_)
+        lk = self.k2_.log_state(d) + self.k2_.log_action(a[:, None], self.actions_[None, :])
+        mx = lk.max(axis=1, keepdims=True)
+        if not np.all(np.isfinite(mx)):
+            raise CkilError(
+                "a query (s, a) has zero kernel weight on every data tuple (its action never occurs)"
+            )
+        return lk - (mx + np.log(np.exp(lk - mx).sum(axis=1, keepdims=True)))
+
+    def _blocks(self, q: int) -> range:
+        step = max(1, self.max_block // max(self.n_, 1))
+        return range(0, q, step)
+
+    def transition_density(self, s: np.ndarray, a: np.ndarray, s_next: np.ndarray) -> np.ndarray:
+        """T-hat(s_next_q | s_q, a_q) for each query row q (dense, blocked)."""
+        self._check_fitted()
+        s, s_next = np.atleast_2d(s).astype(np.float64), np.atleast_2d(s_next).astype(np.float64)
+        a = np.asarray(a, np.int64).reshape(-1)
+        out = np.empty(s.shape[0])
+        step = max(1, self.max_block // max(self.n_, 1))
+        for b in range(0, s.shape[0], step):
+            sl = slice(b, b + step)
+            lw = self._log_w_rows(s[sl], a[sl])
+            lk3 = self.k3_.log_const + self.k3_.log_state(_sqdist_np(s_next[sl], self.next_states_))
+            out[sl] = np.exp(_logsumexp(lw + lk3, axis=1))
+        return out
+
+    def log_transition_density(
+        self, s: np.ndarray, a: np.ndarray, s_next: np.ndarray
+    ) -> np.ndarray:
+        """log T-hat, computed in log space (finite even where T-hat underflows)."""
+        self._check_fitted()
+        s, s_next = np.atleast_2d(s).astype(np.float64), np.atleast_2d(s_next).astype(np.float64)
+        a = np.asarray(a, np.int64).reshape(-1)
+        out = np.empty(s.shape[0])
+        step = max(1, self.max_block // max(self.n_, 1))
+        for b in range(0, s.shape[0], step):
+            sl = slice(b, b + step)
+            lw = self._log_w_rows(s[sl], a[sl])
+            lk3 = self.k3_.log_const + self.k3_.log_state(_sqdist_np(s_next[sl], self.next_states_))
+            out[sl] = _logsumexp(lw + lk3, axis=1)
+        return out
+
+    def joint_density(
+        self, s: np.ndarray, a: np.ndarray, s_next: np.ndarray, a_next: np.ndarray
+    ) -> np.ndarray:
+        """P-hat(s_next_q, a_next_q | s_q, a_q) for each query row q (dense, blocked)."""
+        self._check_fitted()
+        s, s_next = np.atleast_2d(s).astype(np.float64), np.atleast_2d(s_next).astype(np.float64)
+        a = np.asarray(a, np.int64).reshape(-1)
+        a_next = np.asarray(a_next, np.int64).reshape(-1)
+        out = np.empty(s.shape[0])
+        step = max(1, self.max_block // max(self.n_, 1))
+        for b in range(0, s.shape[0], step):
+            sl = slice(b, b + step)
+            lw = self._log_w_rows(s[sl], a[sl])
+            lk1 = (
+                self.k1_.log_const
+                + self.k1_.log_state(_sqdist_np(s_next[sl], self.next_states_))
+                + self.k1_.log_action(a_next[sl][:, None], self.next_actions_[None, :])
+            )
+            out[sl] = np.exp(_logsumexp(lw + lk1, axis=1))
+        return out
+
+    # ----------------------------------------------------------- statistics
+    def choose_backend(self) -> str:
+        self._check_fitted()
+        if self.backend != "auto":
+            return str(self.backend)
+        if self.n_ <= 2000:
+            return "dense"
+        from scipy.spatial import cKDTree
+
+        r = max(k.truncation_radius(self.tol) for k in (self.k1_, self.k2_, self.k3_))
+        rng = np.random.default_rng(0)
+        idx = rng.choice(self.n_, size=min(200, self.n_), replace=False)
+        counts = cKDTree(self.next_states_).query_ball_point(
+            self.next_states_[idx], r, return_length=True
+        )
+        return "neighbors" if float(np.mean(counts)) < 0.05 * self.n_ else "dense"
+
+    def balance_statistics(self, balance_points: str = "observed") -> BalanceStatistics:
+        """A, B, C over the fitted tuples (balance points from their (s', a'), conditioning
+        points their (s, a)). Checks that every statistic is finite."""
+        self._check_fitted()
+        if balance_points not in BALANCE_POINTS:
+            raise ConfigError(
+                f"balance_points must be one of {', '.join(BALANCE_POINTS)}, got {balance_points!r}"
+            )
+        backend = self.choose_backend()
+        stats = (
+            self._stats_dense(balance_points)
+            if backend == "dense"
+            else self._stats_neighbors(balance_points)
+        )
+        stats.check_finite()
+        return stats
+
+    def _balance_layout(self, balance_points: str) -> tuple[np.ndarray, np.ndarray]:
+        """(state_index, actions) of the balance points."""
+        n, c = self.n_, self.n_actions_
+        if balance_points == "observed":
+            return np.arange(n), self.next_actions_.copy()
+        return np.repeat(np.arange(n), c), np.tile(np.arange(c), n)
+
+    def _torch_device(self) -> Any:
+        import torch
+
+        dev = self.device
+        if dev == "auto":
+            dev = "cuda" if torch.cuda.is_available() else "cpu"
+        if str(dev).startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"device {dev!r} requested but no CUDA device is available")
+        return torch.device(dev)
+
+    def _stats_dense(self, balance_points: str) -> BalanceStatistics:
+        import torch
+
+        dev = self._torch_device()
+        f64 = torch.float64
+        n, c = self.n_, self.n_actions_
+        S = torch.as_tensor(self.states_, dtype=f64, device=dev)
+        S2 = torch.as_tensor(self.next_states_, dtype=f64, device=dev)
+        act = torch.as_tensor(self.actions_, device=dev)
+        act2 = torch.as_tensor(self.next_actions_, device=dev)
+        la2 = torch.as_tensor(self.k2_.log_action_table(), dtype=f64, device=dev)
+        la1 = torch.as_tensor(self.k1_.log_action_table(), dtype=f64, device=dev)
+        step = max(1, self.max_block // max(n, 1))
+
+        # W rows, block by block over conditioning points i (cached if it fits the budget).
+        def w_block(i0: int) -> Any:
+            lk = (
+                -0.5 * _sqdist_t(S[i0 : i0 + step], S) / self.k2_.h
+                + la2[act[i0 : i0 + step]][:, act]
+            )
+            return torch.softmax(lk, dim=1)
+
+        cache = n * n <= self.max_block
+        w_full = w_block(0) if cache and step >= n else None
+        all_actions = balance_points == "all_actions"
+        A = torch.zeros((n, c) if all_actions else (n,), dtype=f64, device=dev)
+        B = torch.zeros(n, dtype=f64, device=dev)
+        C = torch.zeros_like(A)
+        jstep = max(1, step // (c if all_actions else 1))
+        for j0 in range(0, n, jstep):
+            sl = slice(j0, j0 + jstep)
+            d = _sqdist_t(S2[sl], S2)
+            k3 = torch.exp(self.k3_.log_const - 0.5 * d / self.k3_.h)
+            base1 = self.k1_.log_const - 0.5 * d / self.k1_.h
+            if all_actions:
+                k1s = [torch.exp(base1 + la1[a][act2][None, :]) for a in range(c)]
+            else:
+                k1s = [torch.exp(base1 + la1[act2[sl]][:, act2])]
+            for i0 in range(0, n, step):
+                w = w_full if w_full is not None else w_block(i0)
+                T = k3 @ w.T
+                B[sl] += (T * T).sum(1)
+                for a, k1 in enumerate(k1s):
+                    P = k1 @ w.T
+                    if all_actions:
+                        A[sl, a] += (P * T).sum(1)
+                        C[sl, a] += (P * P).sum(1)
+                    else:
+                        A[sl] += (P * T).sum(1)
+                        C[sl] += (P * P).sum(1)
+        idx, acts = self._balance_layout(balance_points)
+        Bj = B.cpu().numpy()[idx]
+        return BalanceStatistics(
+            self.next_states_,
+            idx,
+            acts,
+            A.cpu().numpy().reshape(-1),
+            Bj,
+            C.cpu().numpy().reshape(-1),
+            n,
+            "dense",
+            n * n * (c if all_actions else 1),
+        )
+
+    def _pairs(
+        self, x: np.ndarray, y: np.ndarray, radius: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(row, col, squared distance) of all pairs within ``radius`` (zeros included)."""
+        from scipy.spatial import cKDTree
+
+        tx, ty = cKDTree(x), cKDTree(y)
+        res = tx.sparse_distance_matrix(ty, radius, output_type="ndarray")
+        return (
+            res["i"].astype(np.int64),
+            res["j"].astype(np.int64),
+            res["v"].astype(np.float64) ** 2,
+        )
+
+    def _stats_neighbors(self, balance_points: str) -> BalanceStatistics:
+        from scipy import sparse
+
+        n, c = self.n_, self.n_actions_
+        # W: conditioning (s_i, a_i) against data (s_l, a_l), truncated in the state factor.
+        r, col, d2 = self._pairs(self.states_, self.states_, self.k2_.truncation_radius(self.tol))
+        lk = self.k2_.log_state(d2) + self.k2_.log_action(self.actions_[r], self.actions_[col])
+        keep = np.isfinite(lk)
+        r, col, lk = r[keep], col[keep], lk[keep]
+        row_max = np.full(n, -np.inf)
+        np.maximum.at(row_max, r, lk)
+        wv = np.exp(lk - row_max[r])
+        row_sum = np.bincount(r, weights=wv, minlength=n)
+        W = sparse.csr_matrix((wv / row_sum[r], (r, col)), shape=(n, n))
+        WT = W.T.tocsr()
+        # K3 and K1 between balance states s'_j and data s'_l.
+        r3, c3, d3 = self._pairs(
+            self.next_states_, self.next_states_, self.k3_.truncation_radius(self.tol)
+        )
+        K3 = sparse.csr_matrix(
+            (np.exp(self.k3_.log_const + self.k3_.log_state(d3)), (r3, c3)), shape=(n, n)
+        )
+        T = (K3 @ WT).tocsr()
+        B = np.asarray(T.multiply(T).sum(axis=1)).reshape(-1)
+        r1, c1, d1 = self._pairs(
+            self.next_states_, self.next_states_, self.k1_.truncation_radius(self.tol)
+        )
+        base = self.k1_.log_const + self.k1_.log_state(d1)
+        nnz = W.nnz + K3.nnz + T.nnz
+        if balance_points == "observed":
+            targets = [self.next_actions_[r1]]
+        else:
+            targets = [np.full(r1.shape, a) for a in range(c)]
+        As, Cs = [], []
+        for tgt in targets:
+            v = np.exp(base + self.k1_.log_action(tgt, self.next_actions_[c1]))
+            K1 = sparse.csr_matrix((v, (r1, c1)), shape=(n, n))
+            P = (K1 @ WT).tocsr()
+            As.append(np.asarray(P.multiply(T).sum(axis=1)).reshape(-1))
+            Cs.append(np.asarray(P.multiply(P).sum(axis=1)).reshape(-1))
+            nnz += K1.nnz + P.nnz
+        idx, acts = self._balance_layout(balance_points)
+        if balance_points == "observed":
+            A, C = As[0], Cs[0]
+        else:
+            A, C = np.stack(As, axis=1).reshape(-1), np.stack(Cs, axis=1).reshape(-1)
+        return BalanceStatistics(
+            self.next_states_, idx, acts, A, B[idx], C, n, "neighbors", int(nnz)
+        )
+
+
+def _positive(name: str, v: Any) -> float:
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, int | float | np.number)
+        or not math.isfinite(float(v))
+        or float(v) <= 0
+    ):
+        raise ConfigError(f"bandwidth {name} must be a positive number, got {v!r}")
+    return float(v)
+
+
+def _sqdist_np(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    d = (x * x).sum(1)[:, None] + (y * y).sum(1)[None, :] - 2.0 * (x @ y.T)
+    return np.maximum(d, 0.0)
+
+
+def _logsumexp(x: np.ndarray, axis: int) -> np.ndarray:
+    mx = np.max(x, axis=axis, keepdims=True)
+    mx = np.where(np.isfinite(mx), mx, 0.0)
+    with np.errstate(divide="ignore"):
+        return np.squeeze(mx, axis) + np.log(np.exp(x - mx).sum(axis=axis))

@@ -1,0 +1,159 @@
+"""ConditionalKDE against a slow brute-force double sum written straight from equation (9)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ckil.density import ConditionalKDE
+from ckil.errors import CkilError, ConfigError, DataError
+
+
+def _gauss(x, h, normalize):
+    x = np.atleast_1d(np.asarray(x, float))
+    c = (2 * math.pi * h) ** (-x.size / 2) if normalize else 1.0
+    return c * math.exp(-float(x @ x) / (2 * h))
+
+
+def _act(a, b, kind, h, normalize, c, lam=0.1):
+    if kind == "gaussian":
+        return _gauss(np.array([a - b], float), h, normalize)
+    if kind == "indicator":
+        return float(a == b)
+    return (1 - lam) if a == b else lam / (c - 1)
+
+
+def brute_force(s, a, s2, a2, h1, h2, h3, kind, normalize, balance, c):
+    """A, B, C by explicit loops over j, i and l."""
+    n = len(a)
+    if balance == "observed":
+        pts = [(j, a2[j]) for j in range(n)]
+    else:
+        pts = [(j, b) for j in range(n) for b in range(c)]
+
+    def k2(i, l):
+        return _gauss(s[i] - s[l], h2, normalize) * _act(a[i], a[l], kind, h2, normalize, c)
+
+    A, B, C = [], [], []
+    for j, aj in pts:
+        Aj = Bj = Cj = 0.0
+        for i in range(n):
+            den = sum(k2(i, l) for l in range(n))
+            P = (
+                sum(
+                    _gauss(s2[j] - s2[l], h1, normalize)
+                    * _act(aj, a2[l], kind, h1, normalize, c)
+                    * k2(i, l)
+                    for l in range(n)
+                )
+                / den
+            )
+            T = sum(_gauss(s2[j] - s2[l], h3, normalize) * k2(i, l) for l in range(n)) / den
+            Aj += P * T
+            Bj += T * T
+            Cj += P * P
+        A.append(Aj)
+        B.append(Bj)
+        C.append(Cj)
+    return np.array(A), np.array(B), np.array(C)
+
+
+def _data(n=14, d=3, c=3, seed=0):
+    rng = np.random.default_rng(seed)
+    s = rng.normal(size=(n, d))
+    s2 = s + 0.3 * rng.normal(size=(n, d))
+    return s, rng.integers(c, size=n), s2, rng.integers(c, size=n)
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "indicator", "aitchison_aitken"])
+@pytest.mark.parametrize("balance", ["observed", "all_actions"])
+@pytest.mark.parametrize("normalize", [True, False])
+@pytest.mark.parametrize("backend", ["dense", "neighbors"])
+def test_statistics_match_brute_force(kind, balance, normalize, backend):
+    s, a, s2, a2 = _data()
+    h1 = 0.5
+    kde = ConditionalKDE(
+        h1, action_kernel=kind, normalize=normalize, backend=backend, tol=1e-300, max_block=50
+    )
+    kde.fit(s, a, s2, a2, n_actions=3)
+    st = kde.balance_statistics(balance)
+    A, B, C = brute_force(s, a, s2, a2, kde.h1_, kde.h2_, kde.h3_, kind, normalize, balance, 3)
+    for got, want in ((st.A, A), (st.B, B), (st.C, C)):
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-12 * np.abs(want).max())
+
+
+def test_truncated_neighbors_close_to_dense_at_stated_tolerance():
+    rng = np.random.default_rng(1)
+    n, d = 600, 2
+    s = rng.uniform(-3, 3, size=(n, d))
+    s2 = s + 0.05 * rng.normal(size=(n, d))
+    a, a2 = rng.integers(2, size=n), rng.integers(2, size=n)
+    tol = 1e-8
+    dense = (
+        ConditionalKDE(0.01, backend="dense").fit(s, a, s2, a2, 2).balance_statistics("all_actions")
+    )
+    sp = (
+        ConditionalKDE(0.01, backend="neighbors", tol=tol)
+        .fit(s, a, s2, a2, 2)
+        .balance_statistics("all_actions")
+    )
+    assert sp.nnz < dense.nnz / 4  # it really is sparse
+    # Dropping kernel values below tol * peak moves every statistic by at most a few tol
+    # relative to its largest value, and B (a sum of squares) by a few tol pointwise.
+    assert np.abs(sp.A - dense.A).max() <= 10 * tol * np.abs(dense.A).max()
+    assert np.abs(sp.B - dense.B).max() <= 10 * tol * np.abs(dense.B).max()
+    assert (np.abs(sp.B - dense.B) / dense.B).max() <= 10 * tol
+
+
+def test_loss_gradient_matches_brute_force_squared_loss():
+    """d/dpi of sum_j sum_i (P_ji - pi_j T_ji)^2 equals d/dpi of sum_j B pi^2 - 2 A pi."""
+    s, a, s2, a2 = _data(n=10, c=2, seed=3)
+    kde = ConditionalKDE(0.4, action_kernel="indicator", backend="dense").fit(s, a, s2, a2, 2)
+    st = kde.balance_statistics("observed")
+    pi = torch.tensor(
+        np.random.default_rng(0).uniform(0.1, 0.9, size=10), dtype=torch.float64, requires_grad=True
+    )
+    loss = (
+        torch.as_tensor(st.B) * pi**2 - 2 * torch.as_tensor(st.A) * pi + torch.as_tensor(st.C)
+    ).sum()
+    (g,) = torch.autograd.grad(loss, pi)
+    # Brute force: build P and T explicitly from pointwise densities.
+    P = np.array(
+        [[kde.joint_density(s[i], [a[i]], s2[j], [a2[j]])[0] for i in range(10)] for j in range(10)]
+    )
+    T = np.array(
+        [[kde.transition_density(s[i], [a[i]], s2[j])[0] for i in range(10)] for j in range(10)]
+    )
+    pi_np = pi.detach().numpy()
+    brute_loss = float(((P - pi_np[:, None] * T) ** 2).sum())
+    brute_grad = (-2 * (P - pi_np[:, None] * T) * T).sum(1)
+    assert loss.item() == pytest.approx(brute_loss, rel=1e-9)
+    np.testing.assert_allclose(g.numpy(), brute_grad, rtol=1e-9)
+
+
+def test_conditional_distribution_sums_to_one_over_actions():
+    s, a, s2, a2 = _data(n=30, c=3, seed=4)
+    for kind in ("indicator", "aitchison_aitken"):
+        kde = ConditionalKDE(0.3, action_kernel=kind).fit(s, a, s2, a2, 3)
+        st = kde.balance_statistics("all_actions")
+        pi_star = st.pi_star.reshape(-1, 3)
+        np.testing.assert_allclose(pi_star.sum(1), 1.0, rtol=1e-9)
+
+
+def test_bad_inputs():
+    s, a, s2, a2 = _data()
+    with pytest.raises(ConfigError, match="positive"):
+        ConditionalKDE(-1.0).fit(s, a, s2, a2)
+    with pytest.raises(ConfigError, match="h3"):
+        ConditionalKDE(0.1, h3=0.0).fit(s, a, s2, a2)
+    with pytest.raises(DataError, match="next_actions"):
+        ConditionalKDE(0.1).fit(s, a, s2, np.full_like(a2, -1))
+    with pytest.raises(DataError, match="NaN"):
+        bad = s.copy()
+        bad[0, 0] = np.nan
+        ConditionalKDE(0.1).fit(bad, a, s2, a2)
+    with pytest.raises(CkilError, match="not fitted"):
+        ConditionalKDE(0.1).balance_statistics()
+    with pytest.raises(CkilError, match="not finite"):
+        ConditionalKDE(1e-300, backend="dense").fit(s, a, s2, a2).balance_statistics()
