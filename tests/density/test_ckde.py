@@ -25,31 +25,31 @@ def _act(a, b, kind, h, normalize, c, lam=0.1):
 
 
 def brute_force(s, a, s2, a2, h1, h2, h3, kind, normalize, balance, c):
-    """A, B, C by explicit loops over j, i and l."""
+    """A, B, C by explicit loops over balance points j, conditioning points i and data k."""
     n = len(a)
     if balance == "observed":
         pts = [(j, a2[j]) for j in range(n)]
     else:
         pts = [(j, b) for j in range(n) for b in range(c)]
 
-    def k2(i, l):
-        return _gauss(s[i] - s[l], h2, normalize) * _act(a[i], a[l], kind, h2, normalize, c)
+    def k2(i, k):
+        return _gauss(s[i] - s[k], h2, normalize) * _act(a[i], a[k], kind, h2, normalize, c)
 
     A, B, C = [], [], []
     for j, aj in pts:
         Aj = Bj = Cj = 0.0
         for i in range(n):
-            den = sum(k2(i, l) for l in range(n))
+            den = sum(k2(i, k) for k in range(n))
             P = (
                 sum(
-                    _gauss(s2[j] - s2[l], h1, normalize)
-                    * _act(aj, a2[l], kind, h1, normalize, c)
-                    * k2(i, l)
-                    for l in range(n)
+                    _gauss(s2[j] - s2[k], h1, normalize)
+                    * _act(aj, a2[k], kind, h1, normalize, c)
+                    * k2(i, k)
+                    for k in range(n)
                 )
                 / den
             )
-            T = sum(_gauss(s2[j] - s2[l], h3, normalize) * k2(i, l) for l in range(n)) / den
+            T = sum(_gauss(s2[j] - s2[k], h3, normalize) * k2(i, k) for k in range(n)) / den
             Aj += P * T
             Bj += T * T
             Cj += P * P

@@ -82,7 +82,7 @@ def select_bandwidth_cv(
         raise ConfigError(f"bandwidth 'cv' needs at least 10 tuples, got {n}; use scott or set h1")
     rng = np.random.default_rng(seed)
     perm = rng.permutation(n)
-    n_test = max(2, min(int(round(holdout * n)), max_test))
+    n_test = max(2, min(round(holdout * n), max_test))
     test, train = perm[:n_test], perm[n_test:]
     base = rule_of_thumb(len(train), m, "scott")
     grid = [base * f for f in factors]
