@@ -20,7 +20,7 @@ import numpy as np
 from ckil.envs.registry import make_env, resolve_env_id
 from ckil.errors import CkilError
 
-__all__ = ["EvalResult", "evaluate", "evaluate_sequential", "random_return", "rollout"]
+__all__ = ["EvalResult", "empirical_kl", "evaluate", "evaluate_sequential", "random_return", "rollout"]
 
 
 @dataclass(frozen=True)
@@ -281,3 +281,17 @@ def random_return(
         env_id, RandomPolicy(n_actions), n_episodes, seed, deterministic=False, variant=variant
     )
     return EvalResult(env_id, variant, int(seed), r, ln)
+
+
+def empirical_kl(expert: Any, policy: Any, states: np.ndarray) -> float:
+    """Mean over ``states`` of KL(expert(. | s) || policy(. | s)), in nats.
+
+    The paper's Appendix C metric: ``states`` are the states visited by the expert (for
+    example all observations of held-out expert episodes). Policy probabilities are floored
+    at 1e-12 so a learner that rules out an action the expert takes gives a large, finite KL.
+    """
+    p = np.asarray(expert.action_probabilities(states), np.float64)
+    q = np.maximum(np.asarray(policy.action_probabilities(states), np.float64), 1e-12)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(p > 0, p * (np.log(p) - np.log(q)), 0.0)
+    return float(terms.sum(axis=1).mean())

@@ -28,6 +28,7 @@ POLICY_FORMAT = "ckil-policy"
 POLICY_FORMAT_VERSION = 1
 
 __all__ = [
+    "EpsilonPerturbed",
     "MLPPolicy",
     "Policy",
     "RandomPolicy",
@@ -110,6 +111,28 @@ class RandomPolicy(_PolicyBase):
         x, single = _batch(obs)
         a = np.asarray((rng or self._rng).integers(self.n_actions, size=x.shape[0]), dtype=np.int64)
         return a[:1].reshape(()) if single else a
+
+
+class EpsilonPerturbed(_PolicyBase):
+    """``policy`` whose action is replaced by a uniformly random one with probability ``epsilon``:
+    probabilities ``(1 - epsilon) p + epsilon / n_actions``. (Rollouts apply the same
+    perturbation through their ``epsilon`` argument; this class exposes its probabilities,
+    e.g. for the KL metric against an epsilon-perturbed expert.)"""
+
+    def __init__(self, policy: Any, epsilon: float) -> None:
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        self.policy = policy
+        self.epsilon = float(epsilon)
+        self.n_actions = int(policy.n_actions)
+        self.obs_dim = getattr(policy, "obs_dim", None)
+
+    def scores(self, obs: np.ndarray) -> np.ndarray:
+        return np.asarray(self.policy.action_probabilities(obs), np.float64)
+
+    def action_probabilities(self, obs: np.ndarray) -> np.ndarray:
+        p = np.asarray(self.policy.action_probabilities(obs), np.float64)
+        return (1.0 - self.epsilon) * p + self.epsilon / self.n_actions
 
 
 _ACTIVATIONS = ("relu", "elu", "tanh")

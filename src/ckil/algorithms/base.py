@@ -308,6 +308,9 @@ class Learner:
 # Names map to "module:Class"; modules are imported only when an algorithm is used.
 _REGISTRY: dict[str, str] = {
     "bc": "ckil.algorithms.bc:BC",
+    "ckil": "ckil.algorithms.ckil:CKIL",
+    "ckil_tabular": "ckil.algorithms.ckil_tabular:CKILTabular",
+    "bc_tabular": "ckil.algorithms.ckil_tabular:BCTabular",
 }
 
 

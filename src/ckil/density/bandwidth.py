@@ -10,7 +10,7 @@ Rules here return ``h1`` (with the estimator's defaults ``h2 = h1`` and ``h3`` f
   ``sigma = n^(-1/(m+4))`` (Scott) or ``(4/(m+2))^(1/(m+4)) n^(-1/(m+4))`` (Silverman),
   ``h = sigma^2``.
 * ``cv``: maximise the held-out log-likelihood of T-hat(s' | s, a) over a grid of multiples of
-  the Scott value (likelihood cross-validation on a random 20% of the tuples).
+  the Scott value, 2^-10 .. 2 (likelihood cross-validation on a random 20% of the tuples).
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def select_bandwidth_cv(
     n_actions: int,
     action_kernel: str = "indicator",
     normalize: bool = True,
-    factors: tuple[float, ...] = (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0, 2.0),
+    factors: tuple[float, ...] = tuple(2.0**k for k in range(-10, 2)),
     holdout: float = 0.2,
     max_test: int = 2000,
     seed: int = 0,

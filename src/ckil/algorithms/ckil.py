@@ -1,0 +1,305 @@
+"""Conditional Kernel Imitation Learning (CKIL), continuous states, discrete actions.
+
+The paper's Algorithm 1. Expert data -> (s, a, s', a') tuples (only steps whose next action
+is known: the last step of every episode has no a' and is left out). Conditional KDE
+(equation (9), :mod:`ckil.density`) estimates P-hat(s', a' | s, a) and T-hat(s' | s, a), and a
+softmax policy pi_theta is trained to satisfy the Markov balance equation
+P = pi * T (equation (7)) by minimising the sample objective of Algorithm 1, step 6
+(equation (6); equation (8) is its integral form)::
+
+    L(theta) = sum_j sum_i ( P_ji - pi_theta(a'_j | s'_j) T_ji )^2
+               + lam * sum_{s'} sum_{a'} pi_theta(a' | s') log pi_theta(a' | s')
+
+with P_ji = P-hat(s'_j, a'_j | s_i, a_i) and T_ji = T-hat(s'_j | s_i, a_i). The balance term
+is quadratic in pi_j, ``sum_j B_j pi_j^2 - 2 A_j pi_j + C_j`` (A_j = sum_i P_ji T_ji,
+B_j = sum_i T_ji^2, C_j = sum_i P_ji^2; see ckil-notes section 1), so:
+
+``mode = "exact"``
+    A, B, C are computed once from kernel sums over the *whole* dataset; every gradient
+    step then costs one policy forward pass over the balance states.
+``mode = "minibatch"``
+    Algorithm 1 exactly as printed: each step samples ``batch_size`` tuples, runs CKDE on
+    that batch alone (data, conditioning and balance points are all the batch) and takes one
+    gradient step on its objective.
+
+Open choices of the paper (ckil-notes section 2), each a config option:
+
+``standardize``
+    z-score states with the data's mean and std before the kernels (and as the policy's
+    input normalisation). The paper uses raw states. A zero-variance state dimension is
+    kept with std 1, so it adds nothing to any kernel distance (a warning is logged).
+``action_kernel``
+    ``gaussian`` (the action index as a Gaussian coordinate: the literal reading),
+    ``indicator``, or ``aitchison_aitken`` (with ``aa_lambda``).
+``balance_points``
+    ``observed`` (j = each observed (s', a')) or ``all_actions`` (j = each observed s' with
+    every action).
+``normalize_kernels``
+    keep or drop the Gaussian normalising constants.
+``bandwidth``
+    ``paper`` (Table 1, by environment and tau; needs data from a paper environment),
+    ``scott`` / ``silverman`` (rules of thumb for the states the estimator sees),
+    ``cv`` (held-out log-likelihood of T-hat over a grid), or ``auto``. ``h1``/``h2``/``h3``
+    override any rule; ``bandwidth_scale`` multiplies the rule's h1. Bandwidths are the
+    diagonal of H = h I, i.e. variances. In minibatch mode the rules use the batch size as n.
+``loss_weighting``
+    ``sum`` (equation (6) literally: sums over j, i and the balance states), ``mean``
+    (equation (8) with empirical probability measures mu and nu: the balance term averaged
+    over i and j, the entropy term averaged over balance states), or ``normalized`` (each
+    balance point weighted by 1/B_j, i.e. mean_j (pi_j - A_j/B_j)^2, so dense regions do not
+    dominate).
+
+Defaults of the paper (Appendix F): policy MLP 64-32 ReLU + softmax, Adam lr 0.01,
+lam = 0.001. Unstated in the paper and chosen here: 2,000 updates; minibatch size 64 (the
+baselines' batch size) in minibatch mode; exact mode uses all balance points in every step.
+Readout: argmax of the policy (deterministic evaluation).
+
+Before the first gradient step the range of the per-point optimum A_j / B_j is logged
+(``log.info["pi_star"]``): values far from [0, 1] mean the estimator is mis-scaled
+(the literal Gaussian action coordinate gives about 0.40 at data points with two actions).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ckil.algorithms.base import Learner, TrainingLog, batch_indices, obs_stats, option, train_loop
+from ckil.data.transitions import Transitions
+from ckil.density.bandwidth import paper_h1, rule_of_thumb, select_bandwidth_cv
+from ckil.density.ckde import BalanceStatistics, ConditionalKDE
+from ckil.errors import ConfigError, DataError
+from ckil.policies import MLPPolicy
+
+logger = logging.getLogger("ckil")
+
+BANDWIDTH_RULES = ("auto", "paper", "scott", "silverman", "cv")
+
+
+@dataclass(frozen=True)
+class CKILConfig:
+    mode: str = option("exact", "exact (kernel sums over the whole dataset) or minibatch (Algorithm 1 as printed)", choices=("exact", "minibatch"))
+    standardize: bool = option(True, "z-score states before the kernels and the policy")
+    action_kernel: str = option("indicator", "kernel on the discrete action", choices=("gaussian", "indicator", "aitchison_aitken"))
+    aa_lambda: float = option(0.1, "smoothing of the aitchison_aitken action kernel", low=0, high=1, low_open=True)
+    balance_points: str = option("all_actions", "which (s', a') enter the balance term", choices=("observed", "all_actions"))
+    normalize_kernels: bool = option(True, "keep the Gaussian kernels' normalising constants")
+    bandwidth: str = option("auto", "bandwidth rule for h1", choices=BANDWIDTH_RULES)
+    bandwidth_scale: float = option(1.0, "multiplier on the rule's h1", low=0, low_open=True)
+    h1: Any = option(None, "bandwidth (variance) of K1 on (s', a'); overrides the rule")
+    h2: Any = option(None, "bandwidth of K2 on (s, a); default h1")
+    h3: Any = option(None, "bandwidth of K3 on s'; default h1^((m+1)/m) for the gaussian action kernel, else h1")
+    loss_weighting: str = option("mean", "weighting of the objective", choices=("sum", "mean", "normalized"))
+    lam: float = option(1e-3, "entropy regularisation lambda", low=0)
+    lr: float = option(1e-2, "Adam learning rate", low=0, low_open=True)
+    hidden: tuple[int, ...] = option((64, 32), "hidden layer sizes of the policy MLP")
+    activation: str = option("relu", "hidden activation", choices=("relu", "elu", "tanh"))
+    steps: int = option(2000, "number of gradient updates", low=1)
+    batch_size: int = option(64, "minibatch mode: tuples per CKDE batch; exact mode: balance points per update (0 = all)", low=0)
+    backend: str = option("auto", "kernel-sum backend", choices=("auto", "dense", "neighbors"))
+    tol: float = option(1e-12, "truncation tolerance of the neighbors backend", low=0, high=1, low_open=True)
+    device: str = option("cpu", "torch device of the dense backend (cpu, cuda, auto)")
+    log_every: int = option(100, "log the loss every this many updates", low=1)
+    seed: int = option(0, "seed for initialisation and minibatch sampling", low=0)
+
+    def check(self) -> None:
+        for name in ("h1", "h2", "h3"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"ckil: option '{name}' must be a positive bandwidth, got {v!r}")
+        if self.mode == "minibatch" and self.batch_size < 2:
+            raise ConfigError("ckil: minibatch mode needs batch_size >= 2")
+
+
+# The literal reading of the paper: Algorithm 1 as printed, raw states, the action index as
+# a Gaussian coordinate, constants kept, observed (s', a') only, Table 1 bandwidths, eq. (6)'s sums.
+PAPER_PRESET: dict[str, Any] = {
+    "mode": "minibatch",
+    "standardize": False,
+    "action_kernel": "gaussian",
+    "balance_points": "observed",
+    "normalize_kernels": True,
+    "bandwidth": "paper",
+    "loss_weighting": "sum",
+    "batch_size": 64,
+}
+
+
+def balance_loss(
+    probs: Any, stats: BalanceStatistics | Any, weighting: str, lam: float, n_cond: int
+) -> tuple[Any, Any]:
+    """(balance term, entropy term) of the objective for policy probabilities ``probs``
+    (``(n_states, c)`` torch tensor over ``stats.unique_states``) and torch statistics.
+
+    ``stats`` needs ``state_index``, ``actions``, ``A``, ``B``, ``C`` as tensors."""
+    import torch
+
+    pi = probs[stats.state_index, stats.actions]
+    quad = stats.B * pi * pi - 2.0 * stats.A * pi + stats.C
+    plogp = (probs * torch.log(probs.clamp_min(1e-30))).sum(1)
+    if weighting == "sum":
+        return quad.sum(), lam * plogp.sum()
+    if weighting == "mean":
+        return quad.sum() / (quad.shape[0] * n_cond), lam * plogp.mean()
+    safe_b = torch.where(stats.B > 0, stats.B, torch.ones_like(stats.B))
+    w = torch.where(stats.B > 0, 1.0 / safe_b, torch.zeros_like(stats.B))
+    return (w * quad).mean(), lam * plogp.mean()
+
+
+@dataclass
+class _TorchStats:
+    state_index: Any
+    actions: Any
+    A: Any
+    B: Any
+    C: Any
+
+
+def _to_torch(st: BalanceStatistics, rows: np.ndarray | None = None) -> tuple[_TorchStats, np.ndarray]:
+    """Torch statistics (optionally for a subset of balance points) and their unique states."""
+    import torch
+
+    sel = np.arange(st.A.shape[0]) if rows is None else rows
+    used, inv = np.unique(st.state_index[sel], return_inverse=True)
+    ts = _TorchStats(
+        torch.as_tensor(inv), torch.as_tensor(st.actions[sel]),
+        torch.as_tensor(st.A[sel]), torch.as_tensor(st.B[sel]), torch.as_tensor(st.C[sel]),
+    )
+    return ts, st.unique_states[used]
+
+
+class CKIL(Learner):
+    name = "ckil"
+    Config = CKILConfig
+    presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": PAPER_PRESET}
+
+    # -------------------------------------------------------------- bandwidth
+    def _bandwidths(self, z: Transitions, n_est: int) -> dict[str, Any]:
+        """h1, h2, h3 and how h1 was chosen."""
+        c: CKILConfig = self.config
+        m = z.obs_dim
+        rule = c.bandwidth
+        if rule == "auto":
+            rule = "cv" if n_est >= 50 and c.mode == "exact" else "scott"
+        if c.h1 is not None:
+            h1, source = float(c.h1), "h1 option"
+        elif rule == "paper":
+            h1, source = paper_h1(z.env_id, z.n_episodes), f"paper Table 1 ({z.env_id}, tau={z.n_episodes})"
+        elif rule in ("scott", "silverman"):
+            h1, source = rule_of_thumb(n_est, m, rule), f"{rule} rule (n={n_est}, m={m})"
+        else:
+            h1, details = select_bandwidth_cv(
+                z.states, z.actions, z.next_states, z.next_actions, n_actions=z.n_actions,
+                action_kernel=c.action_kernel, normalize=c.normalize_kernels, seed=c.seed,
+            )
+            source = f"likelihood cross-validation {details}"
+        if c.h1 is None:
+            h1 *= c.bandwidth_scale
+        return {"h1": h1, "h2": c.h2, "h3": c.h3, "source": source}
+
+    def _kde(self, bw: dict[str, Any]) -> ConditionalKDE:
+        c: CKILConfig = self.config
+        return ConditionalKDE(
+            bw["h1"], bw["h2"], bw["h3"], action_kernel=c.action_kernel, normalize=c.normalize_kernels,
+            aa_lambda=c.aa_lambda, backend=c.backend, tol=c.tol, device=c.device,
+        )
+
+    # ------------------------------------------------------------------- fit
+    def _fit(self, data: Transitions, rng: np.random.Generator, progress: bool) -> tuple[Any, TrainingLog]:
+        import torch
+
+        c: CKILConfig = self.config
+        q = data.quadruples()
+        if len(q) == 0:
+            raise DataError(
+                "ckil: the data holds no (s, a, s', a') tuple (every episode has length 1, or "
+                "subsampling kept only last steps); CKIL needs a next action for each tuple"
+            )
+        if c.standardize:
+            mean, std = obs_stats(np.concatenate([q.states, q.next_states]))
+            flat = np.flatnonzero(np.concatenate([q.states, q.next_states]).std(axis=0) <= 1e-8)
+            if flat.size:
+                logger.warning("ckil: state dimension(s) %s have zero variance; they add nothing to kernel distances", flat.tolist())
+        else:
+            mean, std = np.zeros(q.obs_dim), np.ones(q.obs_dim)
+        z = Transitions(
+            (q.states - mean) / std, q.actions, (q.next_states - mean) / std, q.next_actions,
+            q.has_next_action, q.terminated, q.episode, q.timestep, q.is_first, q.n_actions, q.env_id,
+        )
+        policy = MLPPolicy(
+            q.obs_dim, q.n_actions, c.hidden, c.activation,
+            mean if c.standardize else None, std if c.standardize else None,
+        )
+        opt = torch.optim.Adam(policy.net.parameters(), lr=c.lr)
+        log = TrainingLog()
+        n_est = len(z) if c.mode == "exact" else min(c.batch_size, len(z))
+        bw = self._bandwidths(z, n_est)
+        log.info.update({"bandwidth": bw, "n_tuples": len(z), "mode": c.mode})
+        logger.info("ckil: %d tuples, h1=%.4g from %s", len(z), bw["h1"], bw["source"])
+
+        def probs_of(states_z: np.ndarray) -> Any:
+            x = torch.as_tensor(states_z, dtype=torch.float32)
+            return torch.softmax(policy.net(x), dim=1).double()
+
+        if c.mode == "exact":
+            kde = self._kde(bw).fit(z.states, z.actions, z.next_states, z.next_actions, z.n_actions)
+            stats = kde.balance_statistics(c.balance_points)
+            log.info.update({"backend": stats.backend, "nnz": stats.nnz, "h2": kde.h2_, "h3": kde.h3_})
+            self._report_pi_star(stats, log)
+            full, full_states = _to_torch(stats)
+            n_points = stats.A.shape[0]
+
+            def step(t: int) -> dict[str, float]:
+                if c.batch_size and c.batch_size < n_points:
+                    ts, states = _to_torch(stats, np.sort(rng.choice(n_points, c.batch_size, replace=False)))
+                    scale = n_points / c.batch_size if c.loss_weighting == "sum" else 1.0
+                else:
+                    ts, states, scale = full, full_states, 1.0
+                bal, ent = balance_loss(probs_of(states), ts, c.loss_weighting, c.lam, stats.n_cond)
+                loss = scale * bal + ent
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                return {"loss": loss.item(), "balance": bal.item(), "entropy_term": ent.item()}
+        else:
+            first = True
+
+            def step(t: int) -> dict[str, float]:
+                nonlocal first
+                idx = batch_indices(rng, len(z), c.batch_size)
+                kde = self._kde(bw).fit(z.states[idx], z.actions[idx], z.next_states[idx], z.next_actions[idx], z.n_actions)
+                kde.backend = "dense"
+                st = kde.balance_statistics(c.balance_points)
+                if first:
+                    self._report_pi_star(st, log)
+                    log.info.update({"h2": kde.h2_, "h3": kde.h3_})
+                    first = False
+                ts, states = _to_torch(st)
+                bal, ent = balance_loss(probs_of(states), ts, c.loss_weighting, c.lam, st.n_cond)
+                loss = bal + ent
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                return {"loss": loss.item(), "balance": bal.item(), "entropy_term": ent.item()}
+
+        train_loop(self.name, c.steps, step, log_every=c.log_every, progress=progress, log=log)
+        return policy, log
+
+    @staticmethod
+    def _report_pi_star(stats: BalanceStatistics, log: TrainingLog) -> None:
+        ps = stats.pi_star
+        ok = ps[np.isfinite(ps)]
+        if ok.size == 0:
+            raise DataError("ckil: every B_j is zero: T-hat vanishes at all balance points (bandwidth far too small)")
+        q = np.quantile(ok, [0.0, 0.05, 0.5, 0.95, 1.0])
+        info = {"min": float(q[0]), "p5": float(q[1]), "median": float(q[2]), "p95": float(q[3]), "max": float(q[4]),
+                "zero_B": int((~np.isfinite(ps)).sum())}
+        log.info["pi_star"] = info
+        logger.info("ckil: per-point optimum A/B: min %.3g, 5%% %.3g, median %.3g, 95%% %.3g, max %.3g",
+                    q[0], q[1], q[2], q[3], q[4])
