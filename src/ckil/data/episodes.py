@@ -29,6 +29,11 @@ from ckil.errors import DataError
 __all__ = ["Dataset", "Episode", "from_arrays"]
 
 
+def _flat2d(a: np.ndarray) -> np.ndarray:
+    """``(n, ...)`` -> ``(n, prod(...))``; unlike ``reshape(n, -1)`` this also works for n = 0."""
+    return a.reshape(a.shape[0], int(np.prod(a.shape[1:])))
+
+
 def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.array(a, copy=True)
     a.setflags(write=False)
@@ -50,7 +55,7 @@ class Episode:
         if obs.ndim == 1:
             obs = obs[:, None]
         elif obs.ndim > 2:
-            obs = obs.reshape(obs.shape[0], -1)
+            obs = _flat2d(obs)
         if obs.ndim != 2:
             raise DataError(f"observations must be a 2-D array (T+1, d), got shape {obs.shape}")
         if not np.issubdtype(obs.dtype, np.number) or np.issubdtype(obs.dtype, np.complexfloating):
@@ -304,7 +309,7 @@ def from_arrays(
     obs = np.asarray(observations)
     if obs.ndim == 1:
         obs = obs[:, None]
-    obs = obs.reshape(obs.shape[0], -1)
+    obs = _flat2d(obs)
     acts = np.asarray(actions)
     if acts.ndim != 1:
         raise DataError(f"actions must be a 1-D array, got shape {acts.shape}")
@@ -334,7 +339,7 @@ def from_arrays(
         raise DataError(f"length mismatch: rewards has {rew.shape[0]} entries, actions has {n}")
     nxt = None if next_observations is None else np.asarray(next_observations)
     if nxt is not None:
-        nxt = nxt.reshape(nxt.shape[0], -1)
+        nxt = _flat2d(nxt[:, None] if nxt.ndim == 1 else nxt)
         if nxt.shape[0] != n:
             raise DataError(
                 f"length mismatch: next_observations has {nxt.shape[0]} rows, actions has {n}"
