@@ -54,7 +54,7 @@ def _batch(obs: np.ndarray, obs_dim: int | None = None) -> tuple[np.ndarray, boo
     single = x.ndim == 1
     if single:
         x = x[None]
-    x = x.reshape(x.shape[0], -1)
+    x = x.reshape(x.shape[0], int(np.prod(x.shape[1:])))
     if obs_dim is not None and x.shape[1] != obs_dim:
         raise ValueError(f"policy expects observations of dimension {obs_dim}, got {x.shape[1]}")
     return x, single
@@ -331,8 +331,11 @@ def read_policy_header(path: str | os.PathLike[str]) -> dict[str, Any]:
         ) from None
     if "ckil" not in meta:
         raise FormatError(f"{path} is a safetensors file but not a ckil policy (no 'ckil' header)")
-    header = json.loads(meta["ckil"])
-    if header.get("format") != POLICY_FORMAT:
+    try:
+        header = json.loads(meta["ckil"])
+    except json.JSONDecodeError:
+        header = None
+    if not isinstance(header, dict) or header.get("format") != POLICY_FORMAT:
         raise FormatError(f"{path} is not a ckil policy file")
     if header.get("format_version") != POLICY_FORMAT_VERSION:
         raise FormatError(
@@ -352,6 +355,11 @@ def load_policy(path: str | os.PathLike[str]) -> Any:
     if cls is None:
         raise FormatError(f"{path}: unknown policy kind {spec.get('kind')!r}")
     tensors = load_file(str(path))
-    pol = cls._from_file(spec, tensors, header.get("algo"), header.get("config") or {})
+    try:
+        pol = cls._from_file(spec, tensors, header.get("algo"), header.get("config") or {})
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
+        # Missing or mis-shaped tensors, or a header field of the wrong type.
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise FormatError(f"{path}: malformed {spec.get('kind')} policy ({msg})") from None
     pol.ckil_version = header.get("ckil_version")
     return pol
