@@ -45,7 +45,9 @@ def test_mlp_predict_shapes(mlp):
     assert mlp.action_probabilities(x[0]).shape == (1, 3)
     s = mlp.predict(x, deterministic=False, rng=np.random.default_rng(0))
     assert s.shape == (10,) and s.dtype == np.int64
-    np.testing.assert_array_equal(s, mlp.predict(x, deterministic=False, rng=np.random.default_rng(0)))
+    np.testing.assert_array_equal(
+        s, mlp.predict(x, deterministic=False, rng=np.random.default_rng(0))
+    )
     with pytest.raises(ValueError, match="expects observations of dimension 4, got 5"):
         mlp.predict(np.zeros(5))
 

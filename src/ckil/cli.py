@@ -166,8 +166,35 @@ def _training_data(args: argparse.Namespace, ds: Any) -> Any:
 
     if args.stride == 1:
         return ds
-    offset: int | str = "random" if args.offset == "random" else int(args.offset)
+    offset: int | str = args.offset
+    if args.offset != "random":
+        try:
+            offset = int(args.offset)
+        except ValueError:
+            raise CkilError(
+                f"--offset must be an integer or 'random', got {args.offset!r}"
+            ) from None
     return to_transitions(ds, stride=args.stride, offset=offset, seed=args.seed_offset)
+
+
+def _check_dataset_env(ds: Any) -> None:
+    """If the dataset names an environment Gymnasium knows, its spaces must match it.
+
+    Training itself needs no environment; a dataset from an unregistered environment (or with
+    no ``env_id``) is trained on without this check."""
+    from ckil.envs import make_env, resolve_env_id
+
+    if not ds.env_id:
+        return
+    try:
+        env_id = resolve_env_id(ds.env_id)
+    except CkilError:
+        return
+    env = make_env(env_id)
+    try:
+        ds.check_env(env)
+    finally:
+        env.close()
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -176,6 +203,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     get_learner_class(args.algo)  # an unknown algorithm is reported before any loading
     ds = load_dataset(args.data)
+    _check_dataset_env(ds)
     overrides: dict[str, Any] = {}
     if args.config:
         overrides.update(json.loads(Path(args.config).read_text()))

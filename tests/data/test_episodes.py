@@ -162,7 +162,9 @@ def test_check_env_accepts_matching_and_refuses_mismatched_spaces(cartpole_demos
         env.close()
     env = make_env("Acrobot-v1")
     try:
-        with pytest.raises(DataError, match="dataset has 2 actions but environment Acrobot-v1 has 3"):
+        with pytest.raises(
+            DataError, match="dataset has 2 actions but environment Acrobot-v1 has 3"
+        ):
             cartpole_demos.check_env(env)
     finally:
         env.close()
@@ -170,7 +172,8 @@ def test_check_env_accepts_matching_and_refuses_mismatched_spaces(cartpole_demos
     env = make_env("Acrobot-v1")
     try:
         with pytest.raises(
-            DataError, match="dataset observations have dimension 4 but environment Acrobot-v1 has 6"
+            DataError,
+            match="dataset observations have dimension 4 but environment Acrobot-v1 has 6",
         ):
             three_actions.check_env(env)
     finally:
@@ -278,4 +281,6 @@ def test_from_arrays_errors_name_the_episode():
     with pytest.raises(DataError, match="actions must be integers"):
         from_arrays(np.concatenate([ep0, ep1]), bad, episode_lengths=[3, 2])
     with pytest.raises(DataError, match=r"episode 1: field 'actions' has value 1 .* for 1 actions"):
-        from_arrays(np.concatenate([ep0, ep1]), [0, 0, 0, 0, 1], episode_lengths=[3, 2], n_actions=1)
+        from_arrays(
+            np.concatenate([ep0, ep1]), [0, 0, 0, 0, 1], episode_lengths=[3, 2], n_actions=1
+        )

@@ -74,7 +74,7 @@ def test_not_a_ckil_file(tmp_path, toy_dataset):
         load_dataset(other)
     garbage = tmp_path / "garbage.npz"
     garbage.write_bytes(b"not a zip file at all")
-    with pytest.raises(FormatError, match="is not a ckil .npz dataset"):
+    with pytest.raises(FormatError, match=r"is not a ckil \.npz dataset"):
         load_dataset(garbage)
 
 

@@ -3,7 +3,14 @@
 import numpy as np
 import pytest
 
-from ckil.envs import ENV_IDS, GridDiscretizer, make_env, mountaincar_grid, resolve_env_id, space_info
+from ckil.envs import (
+    ENV_IDS,
+    GridDiscretizer,
+    make_env,
+    mountaincar_grid,
+    resolve_env_id,
+    space_info,
+)
 from ckil.errors import CkilError, DataError
 
 

@@ -92,7 +92,12 @@ def test_epsilon_perturbation_rate_and_determinism():
 
 @pytest.mark.parametrize(
     "env_id,floor",
-    [("CartPole-v1", 475.0), ("Acrobot-v1", -150.0), ("MountainCar-v0", -160.0), ("LunarLander-v3", 150.0)],
+    [
+        ("CartPole-v1", 475.0),
+        ("Acrobot-v1", -150.0),
+        ("MountainCar-v0", -160.0),
+        ("LunarLander-v3", 150.0),
+    ],
 )
 def test_expert_return_floor(env_id, floor):
     r = evaluate(get_expert("heuristic", env_id), env_id, 4, seed=10_000)

@@ -1,0 +1,370 @@
+"""The command line: user errors are one line on stderr with exit code 2; collect -> train ->
+evaluate end to end."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ckil.cli import main
+from ckil.data import Dataset, Episode, save_dataset
+
+
+def run_ok(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    return out
+
+
+def run_error(capsys, *argv):
+    code = main(list(argv))
+    _, err = capsys.readouterr()
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("ckil: error: ")
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demo") / "cp.npz"
+    assert main(["collect", "--env", "cartpole", "--episodes", "2", "--out", str(path)]) == 0
+    return path
+
+
+@pytest.fixture(scope="module")
+def policy_file(demo_file):
+    path = demo_file.with_name("bc.safetensors")
+    args = ["train", "--algo", "bc", "--data", str(demo_file), "--out", str(path), "--steps", "5"]
+    assert main(args) == 0
+    return path
+
+
+def test_end_to_end_collect_train_evaluate_beats_random(tmp_path, capsys):
+    data, pol, log = tmp_path / "d.npz", tmp_path / "p.safetensors", tmp_path / "log.json"
+    out = run_ok(
+        capsys,
+        "collect",
+        "--env",
+        "CartPole-v1",
+        "--episodes",
+        "3",
+        "--seed",
+        "0",
+        "--out",
+        str(data),
+        "--json",
+    )
+    summary = json.loads(out)
+    assert summary["episodes"] == 3 and summary["env_id"] == "CartPole-v1"
+    run_ok(
+        capsys,
+        "train",
+        "--algo",
+        "bc",
+        "--data",
+        str(data),
+        "--out",
+        str(pol),
+        "--steps",
+        "800",
+        "--log",
+        str(log),
+    )
+    assert json.loads(log.read_text())["records"]
+    res = json.loads(
+        run_ok(
+            capsys,
+            "evaluate",
+            "--policy",
+            str(pol),
+            "--env",
+            "CartPole-v1",
+            "--episodes",
+            "10",
+            "--json",
+        )
+    )
+    rand = json.loads(
+        run_ok(
+            capsys,
+            "evaluate",
+            "--expert",
+            "random",
+            "--env",
+            "CartPole-v1",
+            "--episodes",
+            "10",
+            "--json",
+        )
+    )
+    assert res["n_episodes"] == 10 and len(res["returns"]) == 10
+    assert res["mean"] > rand["mean"] + 100
+
+
+def test_collect_same_seed_same_file(tmp_path):
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    for p in (a, b):
+        assert (
+            main(
+                [
+                    "collect",
+                    "--env",
+                    "acrobot",
+                    "--episodes",
+                    "2",
+                    "--seed",
+                    "4",
+                    "--n-envs",
+                    "1" if p == a else "2",
+                    "--out",
+                    str(p),
+                ]
+            )
+            == 0
+        )
+    with np.load(a) as za, np.load(b) as zb:
+        assert za.files == zb.files
+        for k in za.files:
+            np.testing.assert_array_equal(za[k], zb[k])
+
+
+def test_human_readable_output(capsys, demo_file, policy_file):
+    out = run_ok(
+        capsys, "evaluate", "--policy", str(policy_file), "--env", "cartpole", "--episodes", "2"
+    )
+    assert "mean return" in out and "over 2 episodes" in out
+    out = run_ok(capsys, "info")
+    assert "algorithms: " in out and "bc" in out
+    assert json.loads(run_ok(capsys, "info", str(demo_file), "--json"))["episodes"] == 2
+    assert json.loads(run_ok(capsys, "info", str(policy_file), "--json"))["algo"] == "bc"
+
+
+def test_train_options_from_config_file_and_stride(tmp_path, capsys, demo_file):
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"steps": 3, "hidden": [8]}))
+    out = run_ok(
+        capsys,
+        "train",
+        "--algo",
+        "bc",
+        "--data",
+        str(demo_file),
+        "--out",
+        str(tmp_path / "p.safetensors"),
+        "--config",
+        str(cfg),
+        "--stride",
+        "5",
+        "--offset",
+        "random",
+        "--steps",
+        "4",
+        "--json",
+    )
+    res = json.loads(out)
+    assert res["config"]["steps"] == 4 and res["config"]["hidden"] == [8]  # flags win
+
+
+def test_help_lists_algorithm_options_with_defaults(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--algo", "bc", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "--steps V" in out and "(default: 10000)" in out and "presets: paper" in out
+
+
+# ------------------------------------------------------------------- user errors
+def test_missing_dataset_file(capsys, tmp_path):
+    line = run_error(
+        capsys,
+        "train",
+        "--algo",
+        "bc",
+        "--data",
+        str(tmp_path / "nope.npz"),
+        "--out",
+        str(tmp_path / "p.safetensors"),
+    )
+    assert "dataset file not found" in line
+
+
+def test_missing_policy_file(capsys, tmp_path):
+    line = run_error(
+        capsys, "evaluate", "--policy", str(tmp_path / "nope.safetensors"), "--env", "cartpole"
+    )
+    assert "policy file not found" in line
+    assert "file not found" in run_error(capsys, "info", str(tmp_path / "nope.npz"))
+
+
+def test_wrong_format_version(capsys, tmp_path, demo_file):
+    with np.load(demo_file) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["format_version"] = np.array(7)
+    bad = tmp_path / "v7.npz"
+    np.savez(bad, **arrays)
+    line = run_error(
+        capsys,
+        "train",
+        "--algo",
+        "bc",
+        "--data",
+        str(bad),
+        "--out",
+        str(tmp_path / "p.safetensors"),
+    )
+    assert "dataset format version 7; this ckil reads version 1" in line
+    assert "format version 7" in run_error(capsys, "info", str(bad))
+
+
+def test_not_a_policy_file(capsys, tmp_path, demo_file):
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"\x00" * 64)
+    line = run_error(capsys, "evaluate", "--policy", str(junk), "--env", "cartpole")
+    assert "is not a ckil policy file" in line
+
+
+def test_unknown_environment(capsys, tmp_path):
+    line = run_error(capsys, "collect", "--env", "NoSuchEnv-v0", "--out", str(tmp_path / "x.npz"))
+    assert "unknown environment 'NoSuchEnv-v0'" in line
+    line = run_error(capsys, "evaluate", "--expert", "random", "--env", "NoSuchEnv-v0")
+    assert "unknown environment" in line
+    line = run_error(
+        capsys, "evaluate", "--expert", "heuristic", "--env", "cartpole", "--variant", "start_shift"
+    )
+    assert "exists only for LunarLander" in line
+
+
+def test_unknown_algorithm(capsys, tmp_path, demo_file):
+    line = run_error(
+        capsys,
+        "train",
+        "--algo",
+        "nope",
+        "--data",
+        str(demo_file),
+        "--out",
+        str(tmp_path / "p.safetensors"),
+    )
+    assert "unknown algorithm 'nope'; available: bc" in line
+
+
+def test_data_not_matching_the_environment(capsys, tmp_path):
+    # a dataset that claims to be CartPole but has 3-dimensional observations
+    ds = Dataset((Episode(np.zeros((4, 3)), [0, 1, 0]),), 2, env_id="CartPole-v1")
+    path = save_dataset(ds, tmp_path / "bad.npz")
+    line = run_error(
+        capsys,
+        "train",
+        "--algo",
+        "bc",
+        "--data",
+        str(path),
+        "--out",
+        str(tmp_path / "p.safetensors"),
+    )
+    assert "dataset observations have dimension 3 but environment CartPole-v1 has 4" in line
+
+
+def test_policy_not_matching_the_environment(capsys, policy_file):
+    line = run_error(capsys, "evaluate", "--policy", str(policy_file), "--env", "lunarlander")
+    assert "takes 4-dimensional observations but lunarlander has 8" in line
+    line = run_error(
+        capsys,
+        "evaluate",
+        "--expert",
+        "heuristic",
+        "--env",
+        "acrobot",
+        "--policy",
+        str(policy_file),
+    )
+    assert "either --policy or --expert" in line
+
+
+def test_bad_option_values(capsys, tmp_path, demo_file):
+    out = str(tmp_path / "p.safetensors")
+    line = run_error(
+        capsys, "train", "--algo", "bc", "--data", str(demo_file), "--out", out, "--steps", "-1"
+    )
+    assert "option 'steps' must be >= 1, got -1" in line
+    line = run_error(
+        capsys, "train", "--algo", "bc", "--data", str(demo_file), "--out", out, "--steps", "many"
+    )
+    assert "invalid int value: 'many'" in line
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"bogus": 1}))
+    line = run_error(
+        capsys,
+        "train",
+        "--algo",
+        "bc",
+        "--data",
+        str(demo_file),
+        "--out",
+        out,
+        "--config",
+        str(cfg),
+    )
+    assert "unknown option(s) bogus" in line
+    cfg.write_text("{not json")
+    run_error(
+        capsys,
+        "train",
+        "--algo",
+        "bc",
+        "--data",
+        str(demo_file),
+        "--out",
+        out,
+        "--config",
+        str(cfg),
+    )
+    line = run_error(capsys, "collect", "--env", "cartpole", "--epsilon", "2", "--out", out)
+    assert "epsilon must be in [0, 1]" in line
+    line = run_error(capsys, "collect", "--env", "cartpole", "--episodes", "0", "--out", out)
+    assert "n_episodes must be >= 1" in line
+    line = run_error(
+        capsys,
+        "train",
+        "--algo",
+        "bc",
+        "--data",
+        str(demo_file),
+        "--out",
+        out,
+        "--stride",
+        "3",
+        "--offset",
+        "5",
+    )
+    assert "offset must be an int in [0, 3)" in line
+    line = run_error(
+        capsys,
+        "train",
+        "--algo",
+        "bc",
+        "--data",
+        str(demo_file),
+        "--out",
+        out,
+        "--stride",
+        "3",
+        "--offset",
+        "abc",
+    )
+    assert "--offset must be an integer or 'random', got 'abc'" in line
+
+
+def test_usage_errors(capsys):
+    assert "the following arguments are required: --env" in run_error(
+        capsys, "collect", "--out", "x"
+    )
+    assert "invalid choice" in run_error(capsys, "frobnicate")
+    assert "unrecognized arguments: --bogus" in run_error(capsys, "info", "--bogus")
+    assert "evaluate needs --policy FILE or --expert NAME" in run_error(
+        capsys, "evaluate", "--env", "cartpole"
+    )
