@@ -2,6 +2,7 @@
 
 from ckil.data.episodes import Dataset, Episode, from_arrays
 from ckil.data.io import FORMAT_VERSION, load_dataset, save_dataset
+from ckil.data.minari_io import from_minari, to_minari
 from ckil.data.transitions import Transitions, subsample, to_transitions
 
 __all__ = [
@@ -10,8 +11,10 @@ __all__ = [
     "Episode",
     "Transitions",
     "from_arrays",
+    "from_minari",
     "load_dataset",
     "save_dataset",
     "subsample",
+    "to_minari",
     "to_transitions",
 ]
