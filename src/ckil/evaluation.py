@@ -5,9 +5,14 @@ Episode ``i`` of a rollout with base seed ``seed`` always resets its environment
 generator ``np.random.default_rng([seed, i])``. Results therefore do not depend on the number
 of parallel environments: ``n_envs`` changes speed, never numbers.
 
-Rollouts run on a Gymnasium ``SyncVectorEnv`` with autoreset disabled; finished slots are
-reset (with the next episode's seed) through ``reset_mask``, and the policy is queried once
-per step for the whole batch of live environments.
+Rollouts step ``n_envs`` Gymnasium environments side by side, as Gymnasium's
+``SyncVectorEnv`` does, with one batched policy call per step for all live environments. A
+finished slot is reset at once with the next episode's seed. Deviation from ``SyncVectorEnv``:
+ckil steps only the *live* slots. ``SyncVectorEnv`` steps every slot on every call, so near
+the end of a rollout, when fewer episodes remain than slots, it would keep simulating (and
+resetting) idle environments whose results are thrown away; with LunarLander's variable
+episode lengths that waste was about a third of all physics steps. Stepping the environments
+directly also skips the vector env's per-step info merging.
 """
 
 from __future__ import annotations
@@ -104,106 +109,94 @@ def rollout(
     (T+1, d), ``actions`` (T,), ``rewards`` (T,) and the ``terminated``/``truncated`` flags.
     """
     import gymnasium as gym
-    from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
     from ckil.progress import progress_bar
 
     if n_episodes < 1:
         raise CkilError(f"n_episodes must be >= 1, got {n_episodes}")
+    if int(n_envs) < 1:
+        raise CkilError(f"n_envs must be >= 1, got {n_envs}")
     if not 0.0 <= epsilon <= 1.0:
         raise CkilError(f"epsilon must be in [0, 1], got {epsilon}")
     env_id = resolve_env_id(env_id)
-    k = max(1, min(int(n_envs), n_episodes))
-    venv = SyncVectorEnv(
-        [(lambda: make_env(env_id, variant)) for _ in range(k)],
-        autoreset_mode=AutoresetMode.DISABLED,
-    )
+    k = min(int(n_envs), n_episodes)
+    envs = [make_env(env_id, variant)]
     try:
-        act_space = venv.single_action_space
+        act_space = envs[0].action_space
         if not isinstance(act_space, gym.spaces.Discrete):
             raise CkilError(f"{env_id} has a non-discrete action space")
         n_actions = int(act_space.n)
         pol_n = getattr(policy, "n_actions", n_actions)
         if int(pol_n) != n_actions:
             raise CkilError(f"policy has {pol_n} actions but {env_id} has {n_actions}")
+        envs += [make_env(env_id, variant) for _ in range(k - 1)]
         need_rng = (not deterministic) or epsilon > 0
-        episode_of = np.full(k, -1, np.int64)  # which episode each slot is running
-        rngs: list[np.random.Generator | None] = [None] * k
         returns = np.zeros(n_episodes)
         lengths = np.zeros(n_episodes, np.int64)
         traces: list[dict[str, Any]] | None = [None] * n_episodes if record else None  # type: ignore[list-item]
+        episode_of = np.full(k, -1, np.int64)  # which episode each slot is running (-1: idle)
+        rngs: list[np.random.Generator | None] = [None] * k
         buf: list[dict[str, list[Any]]] = [dict(o=[], a=[], r=[]) for _ in range(k)]
-        seeds: list[int | None] = [seed + i for i in range(k)]
-        obs, _ = venv.reset(seed=seeds)
-        obs = np.asarray(obs, dtype=np.float64).reshape(k, -1)
+        obs: np.ndarray | None = None
         next_ep = 0
-        for s in range(k):
-            episode_of[s] = next_ep
-            rngs[s] = np.random.default_rng([seed, next_ep]) if need_rng else None
+
+        def start(s: int) -> None:
+            # Slot s starts the next episode, reset with its own seed.
+            nonlocal next_ep, obs
+            e = next_ep
             next_ep += 1
-        if record:
-            for s in range(k):
-                buf[s]["o"].append(obs[s].copy())
+            o, _ = envs[s].reset(seed=seed + e)
+            o = np.asarray(o, dtype=np.float64).reshape(-1)
+            if obs is None:
+                obs = np.zeros((k, o.shape[0]))
+            obs[s] = o
+            episode_of[s] = e
+            rngs[s] = np.random.default_rng([seed, e]) if need_rng else None
+            if record:
+                buf[s] = dict(o=[o.copy()], a=[], r=[])
+
+        for s in range(k):
+            start(s)
+        assert obs is not None
         done_count = 0
         bar = progress_bar(total=n_episodes, desc=desc, disable=not progress, unit="ep")
+        live = np.arange(k)
         while done_count < n_episodes:
-            live = np.flatnonzero(episode_of >= 0)
-            acts = np.zeros(k, np.int64)
-            acts[live] = _choose(policy, obs, live, rngs, deterministic, epsilon, n_actions)
-            obs2, rew, term, trunc, _ = venv.step(acts)
-            obs2 = np.asarray(obs2, dtype=np.float64).reshape(k, -1)
-            finished: list[int] = []
-            for s in live.tolist():
+            acts = _choose(policy, obs, live, rngs, deterministic, epsilon, n_actions)
+            ended = False
+            for j, s in enumerate(live.tolist()):
+                a = acts[j]  # np.int64: Gymnasium's Discrete.contains checks it faster than int
+                o2, r, term, trunc, _ = envs[s].step(a)
                 e = int(episode_of[s])
-                returns[e] += float(rew[s])
+                returns[e] += float(r)
                 lengths[e] += 1
+                obs[s] = np.asarray(o2, dtype=np.float64).reshape(-1)
                 if record:
-                    buf[s]["a"].append(int(acts[s]))
-                    buf[s]["r"].append(float(rew[s]))
-                    buf[s]["o"].append(obs2[s].copy())
-                if term[s] or trunc[s]:
+                    buf[s]["a"].append(int(a))
+                    buf[s]["r"].append(float(r))
+                    buf[s]["o"].append(obs[s].copy())
+                if term or trunc:
                     if record and traces is not None:
                         traces[e] = {
                             "observations": np.array(buf[s]["o"]),
                             "actions": np.array(buf[s]["a"], np.int64),
                             "rewards": np.array(buf[s]["r"]),
-                            "terminated": bool(term[s]),
-                            "truncated": bool(trunc[s]) and not bool(term[s]),
+                            "terminated": bool(term),
+                            "truncated": bool(trunc) and not bool(term),
                         }
-                        buf[s] = dict(o=[], a=[], r=[])
-                    finished.append(s)
                     done_count += 1
                     bar.update(1)
-            obs = obs2
-            idle_ended = [int(s) for s in np.flatnonzero((term | trunc) & (episode_of < 0))]
-            finished += idle_ended
-            if finished:
-                mask = np.zeros(k, bool)
-                reset_seeds: list[int | None] = [None] * k
-                for s in finished:
-                    s = int(s)
-                    if next_ep < n_episodes and s not in idle_ended:
-                        episode_of[s] = next_ep
-                        rngs[s] = np.random.default_rng([seed, next_ep]) if need_rng else None
-                        reset_seeds[s] = seed + next_ep
-                        mask[s] = True
-                        next_ep += 1
+                    ended = True
+                    if next_ep < n_episodes:
+                        start(s)
                     else:
-                        # No episode left for this slot. Gymnasium's vector env steps every
-                        # slot, so the idle one is reset too; its results are ignored.
-                        episode_of[s] = -1
-                        mask[s] = True
-                if mask.any():
-                    o_reset, _ = venv.reset(seed=reset_seeds, options={"reset_mask": mask})
-                    o_reset = np.asarray(o_reset, dtype=np.float64).reshape(k, -1)
-                    obs = obs.copy()
-                    obs[mask] = o_reset[mask]
-                    if record:
-                        for s in np.flatnonzero(mask & (episode_of >= 0)).tolist():
-                            buf[s]["o"].append(obs[s].copy())
+                        episode_of[s] = -1  # no episode left: the slot stays idle
+            if ended:
+                live = np.flatnonzero(episode_of >= 0)
         bar.close()
     finally:
-        venv.close()
+        for env in envs:
+            env.close()
     return returns, lengths, traces
 
 
@@ -254,11 +247,8 @@ def evaluate_sequential(
             obs, _ = env.reset(seed=seed + i)
             done = False
             while not done:
-                a = int(
-                    policy.predict(np.asarray(obs, np.float64).reshape(1, -1), deterministic=True)[
-                        0
-                    ]
-                )
+                x = np.asarray(obs, np.float64).reshape(1, -1)
+                a = np.int64(policy.predict(x, deterministic=True)[0])
                 obs, r, term, trunc, _ = env.step(a)
                 returns[i] += float(r)
                 lengths[i] += 1
