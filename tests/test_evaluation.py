@@ -94,5 +94,7 @@ def test_rollout_errors():
         evaluate(pol, "Acrobot-v1", 0)
     with pytest.raises(CkilError, match="policy has 3 actions but CartPole-v1 has 2"):
         evaluate(pol, "CartPole-v1", 1)
+    with pytest.raises(CkilError, match="n_envs must be >= 1, got 0"):
+        evaluate(pol, "Acrobot-v1", 2, n_envs=0)
     with pytest.raises(CkilError, match="unknown environment"):
         evaluate(pol, "NoSuchEnv-v0", 1)
