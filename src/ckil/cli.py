@@ -21,7 +21,7 @@ from ckil.errors import CkilError
 EXIT_USAGE = 2
 
 # Modules that add sub-commands: each defines add_commands(subparsers, common, formatter).
-_EXTRA_COMMANDS: list[str] = []
+_EXTRA_COMMANDS: list[str] = ["ckil.bench.cli"]
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):

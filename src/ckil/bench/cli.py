@@ -1,0 +1,110 @@
+"""``ckil bench`` and ``ckil report``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from ckil.errors import CkilError
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from ckil.bench.config import load_config, load_profile
+    from ckil.bench.runner import run_sweep
+
+    if args.profile and args.config:
+        raise CkilError("give either --profile or --config, not both")
+    cfg = load_config(args.config) if args.config else load_profile(args.profile or "quick")
+    results = args.results or f"bench-{cfg.name}.jsonl"
+    quiet = bool(args.json)
+
+    def log(msg: str) -> None:
+        if not quiet:
+            print(msg, flush=True)
+
+    try:
+        res = run_sweep(
+            cfg,
+            results,
+            workers=args.workers,
+            ray=args.ray,
+            ray_address=args.ray_address,
+            cache=args.cache_dir,
+            retry_failed=args.retry_failed,
+            progress=not args.no_progress,
+            log=log,
+        )
+    except KeyboardInterrupt:
+        print(
+            f"finished runs are kept in {results}; rerun the same command to resume",
+            file=sys.stderr,
+        )
+        raise
+    text = (
+        f"{res['runs_done']} runs done ({res['runs_failed']} failed), {res['runs_skipped']} already "
+        f"finished, {res['runs_total']} in the sweep; {res['wall_s']:.1f}s with "
+        f"{res['workers']} worker(s) [{res['runner']}, {res['threads']} torch thread(s) each]\n"
+        f"results: {res['results']}  (ckil report {res['results']} --out DIR)"
+    )
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(text)
+    return 1 if res["runs_failed"] else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from ckil.bench.report import write_report
+
+    out = args.out or "bench-report"
+    res = write_report(args.results, out)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"wrote {res['report']} ({len(res['figures'])} figures, {res['n_runs']} runs)")
+    return 0
+
+
+def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
+    b = subparsers.add_parser(
+        "bench",
+        help="run a benchmark sweep (profile or TOML config), resumable",
+        formatter_class=formatter,
+    )
+    b.add_argument(
+        "--profile", default=None, help="shipped profile: quick or paper (default quick)"
+    )
+    b.add_argument("--config", default=None, help="TOML sweep config (see docs/benchmark.md)")
+    b.add_argument(
+        "--results",
+        default=None,
+        help="results file (JSONL); default bench-NAME.jsonl. Rerunning resumes it",
+    )
+    b.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="parallel worker processes (default 1; with --ray, the local instance's CPUs, default all)",
+    )
+    b.add_argument("--ray", action="store_true", help="run on a local Ray instance (ckil[ray])")
+    b.add_argument("--ray-address", default=None, help="join this Ray cluster (implies --ray)")
+    b.add_argument(
+        "--cache-dir",
+        default=None,
+        help="expert pool cache (default $CKIL_CACHE_DIR or ~/.cache/ckil)",
+    )
+    b.add_argument("--retry-failed", action="store_true", help="rerun runs recorded as failed")
+    common(b)
+    b.set_defaults(func=cmd_bench)
+
+    r = subparsers.add_parser(
+        "report",
+        help="figures, tables and a markdown report (beside the paper's numbers) from a results file",
+        formatter_class=formatter,
+    )
+    r.add_argument("results", help="results file written by ckil bench")
+    r.add_argument("--out", default=None, help="output folder (default bench-report)")
+    common(r)
+    r.set_defaults(func=cmd_report)

@@ -1,0 +1,469 @@
+"""Run a sweep: one run = draw the data, train, save the policy, evaluate, return a row.
+
+Execution
+---------
+* ``workers == 1`` (and no Ray): runs execute one after another in the driver process.
+* ``workers > 1``: a ``spawn`` process pool; each worker sets
+  ``torch.set_num_threads(max(1, cores // workers))`` (capped by ``OMP_NUM_THREADS`` when
+  that is set) so that the workers together do not oversubscribe the cores.
+* Ray (``ray=True`` or ``ray_address``): one Ray task per run, ``num_cpus=1``, one torch
+  thread each. ``ray_address=None`` starts a local Ray instance with ``workers`` CPUs (all
+  cores when ``workers`` is not given); an address joins an existing cluster, whose size
+  decides the parallelism (``workers`` is then only recorded). The pools are built by the driver and shipped through
+  Ray's object store, so cluster nodes need no shared file system.
+
+In every mode the driver alone writes the results store: each finished run's policy file,
+then its row, fsynced, the moment the run comes back. A run that raises is recorded as a
+``failed`` row with the one-line reason (it does not stop the sweep); rerunning skips it
+unless ``retry_failed`` is set.
+
+MountainCar metric (a choice where the spec is silent): for MountainCar-v0 every run also
+records ``metrics.kl``, the empirical KL divergence KL(expert || learner) averaged over the
+states of the run's training data (the visited states, counted with multiplicity). The
+expert's action probabilities are the heuristic's one-hot choice mixed with the pool's
+epsilon (``(1 - eps) * onehot + eps / n_actions``, exactly how the data were generated);
+the learner's probabilities are clipped below at 1e-12. It is computed for any policy
+(tabular or not), so BC's curve can sit beside CKIL's as in the paper's Figure 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import socket
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ckil.bench.config import RunSpec, SweepConfig, expand_runs, stable_hash
+from ckil.bench.store import ResultsStore
+from ckil.errors import CkilError
+
+__all__ = ["execute_run", "run_sweep", "versions", "worker_threads"]
+
+
+# ------------------------------------------------------------------------- helpers
+def versions() -> dict[str, str]:
+    """ckil, Python and library versions of this process."""
+    from importlib import metadata
+
+    import ckil
+
+    out = {"ckil": ckil.__version__, "python": platform.python_version()}
+    for pkg in ("torch", "numpy", "gymnasium", "scipy", "box2d", "stable-baselines3", "ray"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def worker_threads(workers: int) -> int:
+    """Torch threads per worker: the cores split between the workers, at least one."""
+    n = max(1, _cores() // max(1, workers))
+    env = os.environ.get("OMP_NUM_THREADS")
+    if env and env.isdigit() and int(env) > 0:
+        n = min(n, int(env))
+    return n
+
+
+def _init_worker(threads: int) -> None:
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ["MKL_NUM_THREADS"] = str(threads)
+    os.environ.setdefault("CKIL_NO_PROGRESS", "1")
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def mountaincar_kl(policy: Any, states: np.ndarray, epsilon: float) -> float:
+    """Mean over ``states`` of KL(expert || policy); see the module docstring."""
+    from ckil.experts.heuristics import HeuristicExpert
+
+    expert = HeuristicExpert("MountainCar-v0")
+    n = expert.n_actions
+    p = (1.0 - epsilon) * expert.action_probabilities(states) + epsilon / n
+    q = np.clip(np.asarray(policy.action_probabilities(states), np.float64), 1e-12, None)
+    q = q / q.sum(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(p > 0, p * (np.log(p) - np.log(q)), 0.0)
+    return float(terms.sum(axis=1).mean())
+
+
+# ------------------------------------------------------------------------- one run
+def execute_run(
+    spec: RunSpec,
+    *,
+    pool: Any = None,
+    cache: str | None = None,
+    save_policy: bool = True,
+) -> tuple[dict[str, Any], bytes | None]:
+    """Train and evaluate one run; return its results row (without ``policy_path``) and the
+    policy file's bytes. Errors become a ``failed`` row instead of an exception."""
+    row: dict[str, Any] = {
+        "type": "run",
+        "run_id": spec.run_id,
+        "config_hash": spec.config_hash,
+        "config_name": spec.config_name,
+        "experiment": spec.experiment,
+        "env_id": spec.env_id,
+        "variant": spec.variant,
+        "tau": spec.tau,
+        "repeat": spec.repeat,
+        "algorithm": spec.algo,
+        "label": spec.label,
+        "preset": spec.preset,
+        "overrides": spec.overrides,
+        "ablation": spec.ablation,
+        "pool": spec.pool,
+        "subsample": {"stride": spec.stride, "offset": spec.offset},
+        "seeds": {"data": spec.data_seed, "train": spec.train_seed, "eval": spec.eval_seed},
+        "versions": versions(),
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "torch_threads": _torch_threads(),
+    }
+    blob = None
+    t0 = time.perf_counter()
+    try:
+        blob = _train_and_evaluate(spec, row, pool, cache, save_policy)
+        row["status"] = "ok"
+    except (CkilError, ValueError, RuntimeError, FloatingPointError) as err:
+        msg = str(err).splitlines()[0] if str(err) else ""
+        row["status"] = "failed"
+        row["error"] = f"{type(err).__name__}: {msg}"
+    row["run_wall_s"] = time.perf_counter() - t0
+    row["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    return row, blob
+
+
+def _torch_threads() -> int:
+    import torch
+
+    return int(torch.get_num_threads())
+
+
+def _train_and_evaluate(
+    spec: RunSpec, row: dict[str, Any], pool: Any, cache: str | None, save_policy: bool
+) -> bytes | None:
+    from ckil.algorithms.base import config_to_dict, get_learner_class, make_learner
+    from ckil.bench.pools import draw_episodes, get_pool
+    from ckil.data import to_transitions
+    from ckil.evaluation import evaluate
+    from ckil.policies import TabularPolicy
+
+    p = spec.pool
+    if pool is None:
+        pool = get_pool(spec.env_id, p["expert"], p["size"], p["seed"], p["epsilon"], cache=cache)
+    data, idx = draw_episodes(pool, spec.tau, spec.data_seed)
+    row["episodes"] = idx
+    rets = [ep.total_reward for ep in data.episodes if ep.total_reward is not None]
+    row["data_return"] = float(np.mean(rets)) if rets else None
+    row["data_steps"] = int(sum(len(ep) for ep in data.episodes))
+    trans = to_transitions(data, stride=spec.stride, offset=spec.offset, seed=spec.data_seed)
+    row["n_transitions"] = len(trans)
+    overrides = dict(spec.overrides)
+    fields = {f.name for f in dataclasses.fields(get_learner_class(spec.algo).Config)}
+    if "seed" in fields and "seed" not in overrides:
+        overrides["seed"] = spec.train_seed
+    overrides = {k: (tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()}
+    learner = make_learner(spec.algo, preset=spec.preset, **overrides)
+    fit = learner.fit(trans)
+    row["algo_config"] = config_to_dict(learner.config)
+    row["train_wall_s"] = fit.wall_time_s
+    last = fit.log.last()
+    row["final_log"] = {k: v for k, v in last.items() if k != "step"}
+    t0 = time.perf_counter()
+    res = evaluate(
+        fit.policy,
+        spec.env_id,
+        spec.eval_episodes,
+        spec.eval_seed,
+        n_envs=spec.eval_n_envs,
+        variant=spec.variant,
+    )
+    row["eval_wall_s"] = time.perf_counter() - t0
+    row["eval"] = {
+        "mean": res.mean,
+        "std": res.std,
+        "n_episodes": res.n_episodes,
+        "seed": res.seed,
+        "returns": [float(r) for r in res.returns],
+        "lengths": [int(x) for x in res.lengths],
+    }
+    metrics: dict[str, Any] = {}
+    if spec.env_id == "MountainCar-v0":
+        metrics["kl"] = mountaincar_kl(fit.policy, trans.states, float(p["epsilon"]))
+        metrics["tabular"] = isinstance(fit.policy, TabularPolicy)
+    row["metrics"] = metrics
+    if not save_policy:
+        return None
+    with tempfile.TemporaryDirectory(prefix="ckil-bench-") as d:
+        path = fit.policy.save(Path(d) / "policy.safetensors")
+        return Path(path).read_bytes()
+
+
+# ------------------------------------------------------------------ reference levels
+def _reference_specs(runs: list[RunSpec]) -> list[dict[str, Any]]:
+    seen: dict[str, dict[str, Any]] = {}
+    for r in runs:
+        ref = {
+            "env_id": r.env_id,
+            "variant": r.variant,
+            "pool": r.pool,
+            "eval_seed": r.eval_seed,
+            "eval_episodes": r.eval_episodes,
+        }
+        rid = "ref-" + stable_hash(ref)[:16]
+        seen.setdefault(rid, {"run_id": rid, **ref})
+    return list(seen.values())
+
+
+def reference_row(ref: dict[str, Any], pool: Any) -> dict[str, Any]:
+    """Expert level (returns of the pool's episodes) and random level (a uniformly random
+    policy on the evaluation episodes, in the run's variant)."""
+    from ckil.evaluation import random_return
+
+    rets = np.array([ep.total_reward for ep in pool.episodes if ep.total_reward is not None])
+    rnd = random_return(ref["env_id"], ref["eval_episodes"], ref["eval_seed"], ref["variant"])
+    return {
+        "type": "reference",
+        **ref,
+        "expert": {
+            "mean": float(rets.mean()) if rets.size else None,
+            "std": float(rets.std()) if rets.size else None,
+            "n_episodes": int(rets.size),
+            "source": "pool episodes (collection seeds, unmodified environment)",
+        },
+        "random": {"mean": rnd.mean, "std": rnd.std, "n_episodes": rnd.n_episodes},
+        "versions": versions(),
+    }
+
+
+# -------------------------------------------------------------------------- sweeps
+def _ray_task(
+    spec: RunSpec, pool: Any, save_policy: bool
+) -> tuple[dict[str, Any], bytes | None]:  # pragma: no cover - runs inside Ray
+    _init_worker(1)
+    return execute_run(spec, pool=pool, save_policy=save_policy)
+
+
+def run_sweep(
+    cfg: SweepConfig,
+    results: str | Path,
+    *,
+    workers: int | None = None,
+    ray: bool = False,
+    ray_address: str | None = None,
+    cache: str | None = None,
+    retry_failed: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Run every unfinished run of ``cfg``, appending rows to ``results`` as they finish."""
+    from ckil.bench.pools import get_pool, pool_source
+    from ckil.progress import progress_bar
+
+    use_ray = ray or ray_address is not None
+    if workers is None:  # local: one process; a local Ray instance: every core
+        workers = _cores() if use_ray and ray_address is None else 1
+    if workers < 1:
+        raise CkilError(f"--workers must be >= 1, got {workers}")
+    notices: list[str] = []
+    runs = expand_runs(cfg, notices)
+    for n in notices:
+        log(f"notice: {n}")
+    if not runs:
+        raise CkilError(f"sweep {cfg.name!r} has no runs (no registered algorithm matched)")
+    store = ResultsStore(results)
+    store.open()
+    failed_ids = {r["run_id"] for r in store.rows if r["type"] == "run" and r["status"] == "failed"}
+
+    def pending(rid: str) -> bool:
+        return not store.finished(rid) or (retry_failed and rid in failed_ids)
+
+    todo = [r for r in runs if pending(r.run_id)]
+    t_start = time.time()
+    log(
+        f"sweep {cfg.name} ({cfg.config_hash}): {len(runs)} runs, {len(runs) - len(todo)} already "
+        f"in {store.path}, {len(todo)} to do"
+    )
+    # Pools (built once in the driver, cached on disk) and the reference levels.
+    pools: dict[str, Any] = {}
+    for r in runs:
+        k = stable_hash([r.env_id, r.pool])
+        if k not in pools:
+            p = r.pool
+            src = pool_source(p["expert"], p["epsilon"])
+            log(f"pool {r.env_id}: {p['size']} episodes of {p['expert']} (source: {src})")
+            pools[k] = get_pool(
+                r.env_id,
+                p["expert"],
+                p["size"],
+                p["seed"],
+                p["epsilon"],
+                cache=cache,
+                progress=progress,
+            )
+    for ref in _reference_specs(runs):
+        if not store.finished(ref["run_id"]):
+            pool = pools[stable_hash([ref["env_id"], ref["pool"]])]
+            store.append(reference_row(ref, pool))
+
+    done_now = 0
+    n_failed = 0
+    interrupted = False
+    bar = progress_bar(total=len(runs), desc=f"bench {cfg.name}", disable=not progress, unit="run")
+    bar.update(len(runs) - len(todo))
+
+    def finish(row: dict[str, Any], blob: bytes | None) -> None:
+        nonlocal done_now, n_failed
+        row["policy_path"] = store.write_policy(row["run_id"], blob) if blob else None
+        store.append(row)
+        done_now += 1
+        if row["status"] != "ok":
+            n_failed += 1
+            log(
+                f"run failed: {row['experiment']} {row['env_id']} tau={row['tau']} "
+                f"{row['label']} repeat {row['repeat']}: {row['error']}"
+            )
+        bar.update(1)
+
+    runner = "ray" if use_ray else ("inline" if workers == 1 else "processes")
+    threads = 1 if use_ray else worker_threads(workers)
+    try:
+        if not todo:
+            pass
+        elif use_ray:
+            _run_ray(cfg, todo, pools, workers, ray_address, finish)
+        elif workers == 1:
+            import torch
+
+            old = torch.get_num_threads()
+            torch.set_num_threads(threads)
+            try:
+                for spec in todo:
+                    pool = pools[stable_hash([spec.env_id, spec.pool])]
+                    finish(*execute_run(spec, pool=pool, save_policy=cfg.save_policies))
+            finally:
+                torch.set_num_threads(old)
+        else:
+            _run_processes(cfg, todo, workers, threads, cache, finish)
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        bar.close()
+        wall = time.time() - t_start
+        store.append(
+            {
+                "type": "sweep",
+                "config_hash": cfg.config_hash,
+                "config_name": cfg.name,
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(t_start)),
+                "wall_s": wall,
+                "runner": runner,
+                "workers": workers,
+                "torch_threads_per_worker": threads,
+                "ray_address": ray_address,
+                "runs_total": len(runs),
+                "runs_done": done_now,
+                "runs_failed": n_failed,
+                "interrupted": interrupted,
+                "versions": versions(),
+                "host": socket.gethostname(),
+            }
+        )
+    return {
+        "runs_total": len(runs),
+        "runs_skipped": len(runs) - len(todo),
+        "runs_done": done_now,
+        "runs_failed": n_failed,
+        "wall_s": time.time() - t_start,
+        "runner": runner,
+        "workers": workers,
+        "threads": threads,
+        "results": str(store.path),
+        "notices": notices,
+    }
+
+
+def _run_processes(
+    cfg: SweepConfig,
+    todo: list[RunSpec],
+    workers: int,
+    threads: int,
+    cache: str | None,
+    finish: Callable[[dict[str, Any], bytes | None], None],
+) -> None:
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    ctx = mp.get_context("spawn")
+    ex = ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)
+    )
+    try:
+        futs = {
+            ex.submit(execute_run, spec, cache=cache, save_policy=cfg.save_policies)
+            for spec in todo
+        }
+        while futs:
+            done, futs = wait(futs, return_when=FIRST_COMPLETED)
+            for f in done:
+                finish(*f.result())
+    except BaseException:
+        ex.shutdown(wait=False, cancel_futures=True)
+        raise
+    ex.shutdown(wait=True)
+
+
+def _run_ray(
+    cfg: SweepConfig,
+    todo: list[RunSpec],
+    pools: dict[str, Any],
+    workers: int,
+    address: str | None,
+    finish: Callable[[dict[str, Any], bytes | None], None],
+) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise CkilError("--ray needs Ray: pip install 'ckil[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        if address is None:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+        started = True
+    try:
+        task = ray.remote(num_cpus=1)(_ray_task)
+        refs = {k: ray.put(v) for k, v in pools.items()}
+        pending = [
+            task.remote(spec, refs[stable_hash([spec.env_id, spec.pool])], cfg.save_policies)
+            for spec in todo
+        ]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                finish(*ray.get(ref))
+    except BaseException:
+        for ref in locals().get("pending", []):
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started:
+            ray.shutdown()

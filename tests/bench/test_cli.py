@@ -1,0 +1,123 @@
+"""``ckil bench`` and ``ckil report`` from the command line, end to end on small sweeps."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ckil.bench.config import expand_runs, load_config
+from ckil.bench.store import read_rows
+from ckil.cli import main
+from ckil.policies import load_policy
+
+HERE = Path(__file__).parent
+RUN_KEYS = {
+    "run_id",
+    "config_hash",
+    "seeds",
+    "versions",
+    "train_wall_s",
+    "eval",
+    "policy_path",
+    "episodes",
+    "n_transitions",
+    "algo_config",
+    "metrics",
+    "status",
+}
+
+
+def _runs(path):
+    return [r for r in read_rows(path) if r["type"] == "run"]
+
+
+def test_quick_profile_then_report(bench_env, capsys):
+    assert main(["bench", "--profile", "quick", "--results", "q.jsonl", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "4 runs done (0 failed)" in out
+    runs = _runs("q.jsonl")
+    assert len(runs) == 4 and all(r["status"] == "ok" for r in runs)
+    for r in runs:
+        assert RUN_KEYS <= set(r)
+        assert r["versions"]["ckil"] and r["versions"]["torch"]
+        assert len(r["eval"]["returns"]) == 20 == r["eval"]["n_episodes"]
+        assert r["eval"]["mean"] == pytest.approx(np.mean(r["eval"]["returns"]))
+        assert len(r["episodes"]) == r["tau"]
+        pol = load_policy(Path("q.jsonl").parent / r["policy_path"])
+        assert pol.algo == "bc"
+    # A second run of the same command has nothing left to do.
+    assert main(["bench", "--profile", "quick", "--results", "q.jsonl", "--no-progress"]) == 0
+    assert "0 runs done (0 failed), 4 already finished" in capsys.readouterr().out
+    assert len(_runs("q.jsonl")) == 4
+    assert main(["report", "q.jsonl", "--out", "rep"]) == 0
+    md = Path("rep/report.md").read_text()
+    assert "## Headline" in md and "| CartPole-v1 | figure1 | bc | 1 |" in md
+    assert Path("rep/figure1_cartpole.png").stat().st_size > 10_000
+
+
+def test_tiny_sweep_covers_every_report_section(bench_env, capsys):
+    cfg_path = HERE / "tiny.toml"
+    assert main(["bench", "--config", str(cfg_path), "--results", "t.jsonl", "--no-progress"]) == 0
+    assert "not_yet_registered" in capsys.readouterr().out  # the skipped optional entry
+    runs = _runs("t.jsonl")
+    expected = {s.run_id for s in expand_runs(load_config(cfg_path))}
+    assert {r["run_id"] for r in runs} == expected and len(runs) == len(expected)
+    # Every algorithm of a repeat saw the same episodes; repeats saw different ones.
+    f1 = [r for r in runs if r["experiment"] == "figure1"]
+    by_cell: dict = {}
+    for r in f1:
+        by_cell.setdefault((r["tau"], r["repeat"]), set()).add(tuple(r["episodes"]))
+    assert all(len(v) == 1 for v in by_cell.values())
+    # Same config and seeds: bc and bc-copy must agree exactly.
+    for tau, rep in by_cell:
+        a, b = (
+            next(r for r in f1 if (r["tau"], r["repeat"], r["label"]) == (tau, rep, lab))
+            for lab in ("bc", "bc-copy")
+        )
+        assert a["eval"]["returns"] == b["eval"]["returns"]
+    sub = [r for r in runs if r["experiment"] == "figure1_sub2"]
+    assert sub and all(r["n_transitions"] < r["data_steps"] for r in sub)
+    mc = [r for r in runs if r["env_id"] == "MountainCar-v0"]
+    assert mc and all(r["metrics"]["kl"] > 0 for r in mc)
+    ss = [r for r in runs if r["variant"] == "start_shift"]
+    assert ss and all(r["env_id"] == "LunarLander-v3" for r in ss)
+    refs = [r for r in read_rows("t.jsonl") if r["type"] == "reference"]
+    assert {(r["env_id"], r["variant"]) for r in refs} >= {
+        ("CartPole-v1", "normal"),
+        ("LunarLander-v3", "start_shift"),
+    }
+
+    assert main(["report", "t.jsonl", "--out", "rep", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert set(res["figures"]) == {
+        "figure1_cartpole.png",
+        "figure1_sub2_cartpole.png",
+        "figure2_mountaincar.png",
+        "table2_lunarlander_start_shift.png",
+        "ablation_lr_cartpole.png",
+    }
+    md = Path("rep/report.md").read_text()
+    for section in (
+        "## Figure 1 style",
+        "## Figure 2 style",
+        "## Table 2",
+        "## Ablations",
+        "## Versions",
+    ):
+        assert section in md
+    assert "| bc lr=0.001 | 1 |" in md and "| bc lr=0.01 | 1 |" in md
+
+
+def test_cli_errors_are_one_line(bench_env, capsys, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        'name = "x"\nrepeats = -1\n[[experiments]]\nname = "e"\nenvs = ["CartPole-v1"]\nalgorithms = ["bc"]\n'
+    )
+    assert main(["bench", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"ckil: error: {bad}: repeats must be >= 1, got -1"
+    assert main(["bench", "--profile", "nope"]) == 2
+    assert "unknown profile 'nope'" in capsys.readouterr().err
+    assert main(["report", "missing.jsonl"]) == 2
+    assert "results file not found" in capsys.readouterr().err

@@ -1,0 +1,62 @@
+"""Results store mechanics, the MountainCar KL metric, and a local process-pool sweep."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ckil.bench.runner import mountaincar_kl, worker_threads
+from ckil.bench.store import ResultsStore, read_rows
+from ckil.errors import FormatError
+
+
+def test_incomplete_last_line_is_ignored_then_cut_on_open(tmp_path):
+    p = tmp_path / "r.jsonl"
+    good = {"schema": 1, "type": "run", "run_id": "a", "status": "ok"}
+    p.write_text(json.dumps(good) + "\n" + '{"schema": 1, "type": "run", "run_')
+    assert [r["run_id"] for r in read_rows(p)] == ["a"]
+    store = ResultsStore(p)
+    assert store.finished("a") and not store.finished("b")
+    store.open()
+    store.append({"type": "run", "run_id": "b", "status": "ok"})
+    assert [r["run_id"] for r in read_rows(p)] == ["a", "b"]
+    assert p.read_text().count("\n") == 2
+
+
+def test_a_corrupt_line_in_the_middle_is_an_error(tmp_path):
+    p = tmp_path / "r.jsonl"
+    p.write_text('{"type": "run"}\nnot json\n{"type": "run"}\n')
+    with pytest.raises(FormatError, match="line 2"):
+        read_rows(p)
+
+
+def test_mountaincar_kl_is_zero_for_the_expert_and_positive_otherwise():
+    from ckil.experts.heuristics import HeuristicExpert
+    from ckil.policies import RandomPolicy
+
+    rng = np.random.default_rng(0)
+    s = np.column_stack([rng.uniform(-1.2, 0.6, 200), rng.uniform(-0.07, 0.07, 200)])
+    eps = 0.05
+
+    class Mixed:
+        n_actions = 3
+
+        def action_probabilities(self, x):
+            return (1 - eps) * HeuristicExpert("MountainCar-v0").action_probabilities(x) + eps / 3
+
+    assert mountaincar_kl(Mixed(), s, eps) == pytest.approx(0.0, abs=1e-12)
+    # Uniform learner: KL = sum p log(3 p) for p = (0.9667, 0.0167, 0.0167).
+    p = np.array([1 - eps + eps / 3, eps / 3, eps / 3])
+    assert mountaincar_kl(RandomPolicy(3), s, eps) == pytest.approx(
+        float((p * np.log(3 * p)).sum())
+    )
+
+
+def test_worker_threads_split_the_cores(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    import ckil.bench.runner as runner
+
+    monkeypatch.setattr(runner, "_cores", lambda: 16)
+    assert worker_threads(1) == 16 and worker_threads(4) == 4 and worker_threads(32) == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    assert worker_threads(4) == 2
