@@ -170,3 +170,13 @@ def test_every_algorithm_of_a_repeat_gets_the_same_seeds():
     ab = {(r.tau, r.repeat): r.data_seed for r in runs if r.experiment == "ablation_lr"}
     assert all(f1[k] == v for k, v in ab.items())
     assert len({r.run_id for r in runs}) == len(runs)
+
+
+def test_env_tau_override_tables_apply_per_environment_and_tau():
+    text = BASE.replace(
+        "[[experiments]]", "[override_tables.t.CartPole-v1]\n1 = { steps = 7 }\n\n[[experiments]]"
+    )
+    text += 'taus = [1, 3]\nalgorithms = [{ algo = "bc", overrides = { steps = 5, lr = 0.01 }, env_tau_overrides = "t" }]\n'
+    runs = expand_runs(parse(text))
+    by_tau = {r.tau: r.overrides for r in runs}
+    assert by_tau == {1: {"steps": 7, "lr": 0.01}, 3: {"steps": 5, "lr": 0.01}}
