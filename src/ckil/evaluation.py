@@ -25,7 +25,14 @@ import numpy as np
 from ckil.envs.registry import make_env, resolve_env_id
 from ckil.errors import CkilError
 
-__all__ = ["EvalResult", "empirical_kl", "evaluate", "evaluate_sequential", "random_return", "rollout"]
+__all__ = [
+    "EvalResult",
+    "empirical_kl",
+    "evaluate",
+    "evaluate_sequential",
+    "random_return",
+    "rollout",
+]
 
 
 @dataclass(frozen=True)

@@ -24,9 +24,13 @@ from ckil.policies import load_policy
 # Per-algorithm options that keep the conformance fits small; merged over the step override.
 CONFORMANCE_OVERRIDES: dict[str, dict[str, object]] = {
     "bc": {"batch_size": 16},
+    # The conformance data are 4-D CartPole states: a coarse grid keeps the counts small.
+    "ckil_tabular": {"bins": 4},
+    "bc_tabular": {"bins": 4},
+    "ckil": {"batch_size": 16},
 }
 # Algorithms whose fitted policy does not depend on the seed.
-SEED_INDEPENDENT: set[str] = set()
+SEED_INDEPENDENT: set[str] = {"ckil_tabular", "bc_tabular"}
 # Names of the "how long to train" option, whichever the algorithm uses.
 STEP_FIELDS = ("steps", "n_steps", "iterations", "updates", "epochs")
 SMALL_STEPS = 30

@@ -110,7 +110,10 @@ def test_optional_unregistered_algorithms_are_skipped_with_a_notice():
 def test_star_means_every_registered_algorithm(monkeypatch):
     from ckil.algorithms import base
 
-    monkeypatch.setitem(base._REGISTRY, "bc_twin", "ckil.algorithms.bc:BC")
+    # A registry of exactly two algorithms, whatever else is registered in ckil.
+    monkeypatch.setattr(
+        base, "_REGISTRY", {"bc": "ckil.algorithms.bc:BC", "bc_twin": "ckil.algorithms.bc:BC"}
+    )
     cfg = parse(
         BASE + 'algorithms = ["*", { algo = "bc", label = "bc-fast", overrides = { steps = 5 } }]\n'
     )

@@ -82,26 +82,48 @@ BANDWIDTH_RULES = ("auto", "paper", "scott", "silverman", "cv")
 
 @dataclass(frozen=True)
 class CKILConfig:
-    mode: str = option("exact", "exact (kernel sums over the whole dataset) or minibatch (Algorithm 1 as printed)", choices=("exact", "minibatch"))
+    mode: str = option(
+        "exact",
+        "exact (kernel sums over the whole dataset) or minibatch (Algorithm 1 as printed)",
+        choices=("exact", "minibatch"),
+    )
     standardize: bool = option(True, "z-score states before the kernels and the policy")
-    action_kernel: str = option("indicator", "kernel on the discrete action", choices=("gaussian", "indicator", "aitchison_aitken"))
-    aa_lambda: float = option(0.1, "smoothing of the aitchison_aitken action kernel", low=0, high=1, low_open=True)
-    balance_points: str = option("all_actions", "which (s', a') enter the balance term", choices=("observed", "all_actions"))
+    action_kernel: str = option(
+        "indicator",
+        "kernel on the discrete action",
+        choices=("gaussian", "indicator", "aitchison_aitken"),
+    )
+    aa_lambda: float = option(
+        0.1, "smoothing of the aitchison_aitken action kernel", low=0, high=1, low_open=True
+    )
+    balance_points: str = option(
+        "all_actions", "which (s', a') enter the balance term", choices=("observed", "all_actions")
+    )
     normalize_kernels: bool = option(True, "keep the Gaussian kernels' normalising constants")
     bandwidth: str = option("auto", "bandwidth rule for h1", choices=BANDWIDTH_RULES)
     bandwidth_scale: float = option(1.0, "multiplier on the rule's h1", low=0, low_open=True)
-    h1: Any = option(None, "bandwidth (variance) of K1 on (s', a'); overrides the rule")
-    h2: Any = option(None, "bandwidth of K2 on (s, a); default h1")
-    h3: Any = option(None, "bandwidth of K3 on s'; default h1^((m+1)/m) for the gaussian action kernel, else h1")
-    loss_weighting: str = option("mean", "weighting of the objective", choices=("sum", "mean", "normalized"))
+    h1: float | None = option(None, "bandwidth (variance) of K1 on (s', a'); overrides the rule")
+    h2: float | None = option(None, "bandwidth of K2 on (s, a); default h1")
+    h3: float | None = option(
+        None, "bandwidth of K3 on s'; default h1^((m+1)/m) for the gaussian action kernel, else h1"
+    )
+    loss_weighting: str = option(
+        "mean", "weighting of the objective", choices=("sum", "mean", "normalized")
+    )
     lam: float = option(1e-3, "entropy regularisation lambda", low=0)
     lr: float = option(1e-2, "Adam learning rate", low=0, low_open=True)
     hidden: tuple[int, ...] = option((64, 32), "hidden layer sizes of the policy MLP")
     activation: str = option("relu", "hidden activation", choices=("relu", "elu", "tanh"))
     steps: int = option(2000, "number of gradient updates", low=1)
-    batch_size: int = option(64, "minibatch mode: tuples per CKDE batch; exact mode: balance points per update (0 = all)", low=0)
+    batch_size: int = option(
+        64,
+        "minibatch mode: tuples per CKDE batch; exact mode: balance points per update (0 = all)",
+        low=0,
+    )
     backend: str = option("auto", "kernel-sum backend", choices=("auto", "dense", "neighbors"))
-    tol: float = option(1e-12, "truncation tolerance of the neighbors backend", low=0, high=1, low_open=True)
+    tol: float = option(
+        1e-12, "truncation tolerance of the neighbors backend", low=0, high=1, low_open=True
+    )
     device: str = option("cpu", "torch device of the dense backend (cpu, cuda, auto)")
     log_every: int = option(100, "log the loss every this many updates", low=1)
     seed: int = option(0, "seed for initialisation and minibatch sampling", low=0)
@@ -111,7 +133,12 @@ class CKILConfig:
             v = getattr(self, name)
             if v is None:
                 continue
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not math.isfinite(v)
+                or v <= 0
+            ):
                 raise ConfigError(f"ckil: option '{name}' must be a positive bandwidth, got {v!r}")
         if self.mode == "minibatch" and self.batch_size < 2:
             raise ConfigError("ckil: minibatch mode needs batch_size >= 2")
@@ -132,7 +159,7 @@ PAPER_PRESET: dict[str, Any] = {
 
 
 def balance_loss(
-    probs: Any, stats: BalanceStatistics | Any, weighting: str, lam: float, n_cond: int
+    probs: Any, stats: Any, weighting: str, lam: float, n_cond: int
 ) -> tuple[Any, Any]:
     """(balance term, entropy term) of the objective for policy probabilities ``probs``
     (``(n_states, c)`` torch tensor over ``stats.unique_states``) and torch statistics.
@@ -161,15 +188,20 @@ class _TorchStats:
     C: Any
 
 
-def _to_torch(st: BalanceStatistics, rows: np.ndarray | None = None) -> tuple[_TorchStats, np.ndarray]:
+def _to_torch(
+    st: BalanceStatistics, rows: np.ndarray | None = None
+) -> tuple[_TorchStats, np.ndarray]:
     """Torch statistics (optionally for a subset of balance points) and their unique states."""
     import torch
 
     sel = np.arange(st.A.shape[0]) if rows is None else rows
     used, inv = np.unique(st.state_index[sel], return_inverse=True)
     ts = _TorchStats(
-        torch.as_tensor(inv), torch.as_tensor(st.actions[sel]),
-        torch.as_tensor(st.A[sel]), torch.as_tensor(st.B[sel]), torch.as_tensor(st.C[sel]),
+        torch.as_tensor(inv),
+        torch.as_tensor(st.actions[sel]),
+        torch.as_tensor(st.A[sel]),
+        torch.as_tensor(st.B[sel]),
+        torch.as_tensor(st.C[sel]),
     )
     return ts, st.unique_states[used]
 
@@ -190,13 +222,22 @@ class CKIL(Learner):
         if c.h1 is not None:
             h1, source = float(c.h1), "h1 option"
         elif rule == "paper":
-            h1, source = paper_h1(z.env_id, z.n_episodes), f"paper Table 1 ({z.env_id}, tau={z.n_episodes})"
+            h1, source = (
+                paper_h1(z.env_id, z.n_episodes),
+                f"paper Table 1 ({z.env_id}, tau={z.n_episodes})",
+            )
         elif rule in ("scott", "silverman"):
             h1, source = rule_of_thumb(n_est, m, rule), f"{rule} rule (n={n_est}, m={m})"
         else:
             h1, details = select_bandwidth_cv(
-                z.states, z.actions, z.next_states, z.next_actions, n_actions=z.n_actions,
-                action_kernel=c.action_kernel, normalize=c.normalize_kernels, seed=c.seed,
+                z.states,
+                z.actions,
+                z.next_states,
+                z.next_actions,
+                n_actions=z.n_actions,
+                action_kernel=c.action_kernel,
+                normalize=c.normalize_kernels,
+                seed=c.seed,
             )
             source = f"likelihood cross-validation {details}"
         if c.h1 is None:
@@ -206,12 +247,21 @@ class CKIL(Learner):
     def _kde(self, bw: dict[str, Any]) -> ConditionalKDE:
         c: CKILConfig = self.config
         return ConditionalKDE(
-            bw["h1"], bw["h2"], bw["h3"], action_kernel=c.action_kernel, normalize=c.normalize_kernels,
-            aa_lambda=c.aa_lambda, backend=c.backend, tol=c.tol, device=c.device,
+            bw["h1"],
+            bw["h2"],
+            bw["h3"],
+            action_kernel=c.action_kernel,
+            normalize=c.normalize_kernels,
+            aa_lambda=c.aa_lambda,
+            backend=c.backend,
+            tol=c.tol,
+            device=c.device,
         )
 
     # ------------------------------------------------------------------- fit
-    def _fit(self, data: Transitions, rng: np.random.Generator, progress: bool) -> tuple[Any, TrainingLog]:
+    def _fit(
+        self, data: Transitions, rng: np.random.Generator, progress: bool
+    ) -> tuple[Any, TrainingLog]:
         import torch
 
         c: CKILConfig = self.config
@@ -225,16 +275,32 @@ class CKIL(Learner):
             mean, std = obs_stats(np.concatenate([q.states, q.next_states]))
             flat = np.flatnonzero(np.concatenate([q.states, q.next_states]).std(axis=0) <= 1e-8)
             if flat.size:
-                logger.warning("ckil: state dimension(s) %s have zero variance; they add nothing to kernel distances", flat.tolist())
+                logger.warning(
+                    "ckil: state dimension(s) %s have zero variance; they add nothing to kernel distances",
+                    flat.tolist(),
+                )
         else:
             mean, std = np.zeros(q.obs_dim), np.ones(q.obs_dim)
         z = Transitions(
-            (q.states - mean) / std, q.actions, (q.next_states - mean) / std, q.next_actions,
-            q.has_next_action, q.terminated, q.episode, q.timestep, q.is_first, q.n_actions, q.env_id,
+            (q.states - mean) / std,
+            q.actions,
+            (q.next_states - mean) / std,
+            q.next_actions,
+            q.has_next_action,
+            q.terminated,
+            q.episode,
+            q.timestep,
+            q.is_first,
+            q.n_actions,
+            q.env_id,
         )
         policy = MLPPolicy(
-            q.obs_dim, q.n_actions, c.hidden, c.activation,
-            mean if c.standardize else None, std if c.standardize else None,
+            q.obs_dim,
+            q.n_actions,
+            c.hidden,
+            c.activation,
+            mean if c.standardize else None,
+            std if c.standardize else None,
         )
         opt = torch.optim.Adam(policy.net.parameters(), lr=c.lr)
         log = TrainingLog()
@@ -250,14 +316,18 @@ class CKIL(Learner):
         if c.mode == "exact":
             kde = self._kde(bw).fit(z.states, z.actions, z.next_states, z.next_actions, z.n_actions)
             stats = kde.balance_statistics(c.balance_points)
-            log.info.update({"backend": stats.backend, "nnz": stats.nnz, "h2": kde.h2_, "h3": kde.h3_})
+            log.info.update(
+                {"backend": stats.backend, "nnz": stats.nnz, "h2": kde.h2_, "h3": kde.h3_}
+            )
             self._report_pi_star(stats, log)
             full, full_states = _to_torch(stats)
             n_points = stats.A.shape[0]
 
             def step(t: int) -> dict[str, float]:
                 if c.batch_size and c.batch_size < n_points:
-                    ts, states = _to_torch(stats, np.sort(rng.choice(n_points, c.batch_size, replace=False)))
+                    ts, states = _to_torch(
+                        stats, np.sort(rng.choice(n_points, c.batch_size, replace=False))
+                    )
                     scale = n_points / c.batch_size if c.loss_weighting == "sum" else 1.0
                 else:
                     ts, states, scale = full, full_states, 1.0
@@ -273,7 +343,13 @@ class CKIL(Learner):
             def step(t: int) -> dict[str, float]:
                 nonlocal first
                 idx = batch_indices(rng, len(z), c.batch_size)
-                kde = self._kde(bw).fit(z.states[idx], z.actions[idx], z.next_states[idx], z.next_actions[idx], z.n_actions)
+                kde = self._kde(bw).fit(
+                    z.states[idx],
+                    z.actions[idx],
+                    z.next_states[idx],
+                    z.next_actions[idx],
+                    z.n_actions,
+                )
                 kde.backend = "dense"
                 st = kde.balance_statistics(c.balance_points)
                 if first:
@@ -296,10 +372,24 @@ class CKIL(Learner):
         ps = stats.pi_star
         ok = ps[np.isfinite(ps)]
         if ok.size == 0:
-            raise DataError("ckil: every B_j is zero: T-hat vanishes at all balance points (bandwidth far too small)")
+            raise DataError(
+                "ckil: every B_j is zero: T-hat vanishes at all balance points (bandwidth far too small)"
+            )
         q = np.quantile(ok, [0.0, 0.05, 0.5, 0.95, 1.0])
-        info = {"min": float(q[0]), "p5": float(q[1]), "median": float(q[2]), "p95": float(q[3]), "max": float(q[4]),
-                "zero_B": int((~np.isfinite(ps)).sum())}
+        info = {
+            "min": float(q[0]),
+            "p5": float(q[1]),
+            "median": float(q[2]),
+            "p95": float(q[3]),
+            "max": float(q[4]),
+            "zero_B": int((~np.isfinite(ps)).sum()),
+        }
         log.info["pi_star"] = info
-        logger.info("ckil: per-point optimum A/B: min %.3g, 5%% %.3g, median %.3g, 95%% %.3g, max %.3g",
-                    q[0], q[1], q[2], q[3], q[4])
+        logger.info(
+            "ckil: per-point optimum A/B: min %.3g, 5%% %.3g, median %.3g, 95%% %.3g, max %.3g",
+            q[0],
+            q[1],
+            q[2],
+            q[3],
+            q[4],
+        )

@@ -53,11 +53,21 @@ class CountingEstimator:
         self.n_states = int(n_states)
         self.n_actions = int(n_actions)
 
-    def fit(self, s: np.ndarray, a: np.ndarray, s2: np.ndarray, a2: np.ndarray) -> CountingEstimator:
+    def fit(
+        self, s: np.ndarray, a: np.ndarray, s2: np.ndarray, a2: np.ndarray
+    ) -> CountingEstimator:
         S, C = self.n_states, self.n_actions
         self.eta_sa_ = np.bincount(s * C + a, minlength=S * C).reshape(S, C).astype(np.float64)
-        self.eta_sas_ = np.bincount((s * C + a) * S + s2, minlength=S * C * S).reshape(S, C, S).astype(np.float64)
-        self.eta_sasa_ = np.bincount(((s * C + a) * S + s2) * C + a2, minlength=S * C * S * C).reshape(S, C, S, C).astype(np.float64)
+        self.eta_sas_ = (
+            np.bincount((s * C + a) * S + s2, minlength=S * C * S)
+            .reshape(S, C, S)
+            .astype(np.float64)
+        )
+        self.eta_sasa_ = (
+            np.bincount(((s * C + a) * S + s2) * C + a2, minlength=S * C * S * C)
+            .reshape(S, C, S, C)
+            .astype(np.float64)
+        )
         return self
 
     def transition(self) -> np.ndarray:
@@ -68,7 +78,9 @@ class CountingEstimator:
     def joint(self) -> np.ndarray:
         """P-hat[s, a, s', a'] with the uniform fallback where eta(s, a) = 0."""
         den = self.eta_sa_[:, :, None, None]
-        return np.where(den > 0, self.eta_sasa_ / np.maximum(den, 1), 1.0 / (self.n_states * self.n_actions))
+        return np.where(
+            den > 0, self.eta_sasa_ / np.maximum(den, 1), 1.0 / (self.n_states * self.n_actions)
+        )
 
     def balance_statistics(self) -> tuple[np.ndarray, np.ndarray]:
         """A[s', a'] and B[s'] summed over the data's (s, a) tuples (weights eta(s, a))."""
@@ -80,9 +92,14 @@ class CountingEstimator:
 
 
 def _grid(cfg: Any, data: Transitions) -> GridDiscretizer:
-    if cfg.grid == "mountaincar":
+    grid = cfg.grid
+    if grid == "auto":
+        grid = "mountaincar" if data.env_id == "MountainCar-v0" and data.obs_dim == 2 else "data"
+    if grid == "mountaincar":
         if data.obs_dim != 2:
-            raise DataError(f"grid 'mountaincar' needs 2-dimensional observations, got {data.obs_dim}")
+            raise DataError(
+                f"grid 'mountaincar' needs 2-dimensional observations, got {data.obs_dim}"
+            )
         return mountaincar_grid(cfg.bins)
     lo = np.minimum(data.states.min(0), data.next_states.min(0))
     hi = np.maximum(data.states.max(0), data.next_states.max(0))
@@ -96,12 +113,18 @@ def _grid(cfg: Any, data: Transitions) -> GridDiscretizer:
 
 @dataclass(frozen=True)
 class CKILTabularConfig:
-    grid: str = option("mountaincar", "state grid: mountaincar (the paper's box) or data (the data's bounding box)", choices=("mountaincar", "data"))
+    grid: str = option(
+        "auto",
+        "state grid: mountaincar (the paper's box), data (the data's bounding box) or auto (mountaincar for MountainCar-v0 data, else data)",
+        choices=("auto", "mountaincar", "data"),
+    )
     bins: int = option(15, "grid cells per state dimension", low=1)
     lr: float = option(0.5, "gradient-descent learning rate", low=0, low_open=True)
     lam: float = option(1e-3, "entropy regularisation lambda", low=0)
     steps: int = option(500, "number of full-batch gradient steps", low=1)
-    loss_weighting: str = option("normalized", "weighting of the objective", choices=("sum", "mean", "normalized"))
+    loss_weighting: str = option(
+        "normalized", "weighting of the objective", choices=("sum", "mean", "normalized")
+    )
     log_every: int = option(50, "log every this many steps", low=1)
     seed: int = option(0, "seed (the method itself is deterministic)", low=0)
 
@@ -111,7 +134,9 @@ class CKILTabular(Learner):
     Config = CKILTabularConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": {"loss_weighting": "sum"}}
 
-    def _fit(self, data: Transitions, rng: np.random.Generator, progress: bool) -> tuple[Any, TrainingLog]:
+    def _fit(
+        self, data: Transitions, rng: np.random.Generator, progress: bool
+    ) -> tuple[Any, TrainingLog]:
         import torch
 
         c: CKILTabularConfig = self.config
@@ -120,7 +145,9 @@ class CKILTabular(Learner):
             raise DataError("ckil_tabular: the data holds no (s, a, s', a') tuple")
         grid = _grid(c, data)
         S, C = grid.n_states, data.n_actions
-        est = CountingEstimator(S, C).fit(grid.index(q.states), q.actions, grid.index(q.next_states), q.next_actions)
+        est = CountingEstimator(S, C).fit(
+            grid.index(q.states), q.actions, grid.index(q.next_states), q.next_actions
+        )
         A_np, B_np = est.balance_statistics()
         visited = np.flatnonzero(est.eta_sas_.sum(axis=(0, 1)) > 0)
         A = torch.as_tensor(A_np[visited])
@@ -153,7 +180,11 @@ class CKILTabular(Learner):
 
 @dataclass(frozen=True)
 class BCTabularConfig:
-    grid: str = option("mountaincar", "state grid: mountaincar or data", choices=("mountaincar", "data"))
+    grid: str = option(
+        "auto",
+        "state grid: auto, mountaincar or data (as for ckil_tabular)",
+        choices=("auto", "mountaincar", "data"),
+    )
     bins: int = option(15, "grid cells per state dimension", low=1)
     lr: float = option(0.5, "gradient-descent learning rate", low=0, low_open=True)
     steps: int = option(500, "number of full-batch gradient steps", low=1)
@@ -165,7 +196,9 @@ class BCTabular(Learner):
     name = "bc_tabular"
     Config = BCTabularConfig
 
-    def _fit(self, data: Transitions, rng: np.random.Generator, progress: bool) -> tuple[Any, TrainingLog]:
+    def _fit(
+        self, data: Transitions, rng: np.random.Generator, progress: bool
+    ) -> tuple[Any, TrainingLog]:
         import torch
         import torch.nn.functional as F
 
@@ -173,7 +206,9 @@ class BCTabular(Learner):
         grid = _grid(c, data)
         cells = torch.as_tensor(grid.index(data.states))
         acts = torch.as_tensor(data.actions)
-        logits = torch.zeros((grid.n_states, data.n_actions), dtype=torch.float64, requires_grad=True)
+        logits = torch.zeros(
+            (grid.n_states, data.n_actions), dtype=torch.float64, requires_grad=True
+        )
         opt = torch.optim.SGD([logits], lr=c.lr)
 
         def step(t: int) -> dict[str, float]:

@@ -28,6 +28,8 @@ PAPER_H1: dict[str, dict[int, float]] = {
     "LunarLander-v3": {1: 0.009, 3: 0.005, 7: 0.0005, 10: 0.00008, 15: 0.00005},
 }
 
+CV_FACTORS: tuple[float, ...] = tuple(2.0**e for e in range(-10, 2))
+
 __all__ = ["PAPER_H1", "paper_h1", "rule_of_thumb", "select_bandwidth_cv"]
 
 
@@ -65,7 +67,7 @@ def select_bandwidth_cv(
     n_actions: int,
     action_kernel: str = "indicator",
     normalize: bool = True,
-    factors: tuple[float, ...] = tuple(2.0**k for k in range(-10, 2)),
+    factors: tuple[float, ...] = CV_FACTORS,
     holdout: float = 0.2,
     max_test: int = 2000,
     seed: int = 0,
