@@ -445,7 +445,9 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         formatter_class=fmt,
     )
     q.add_argument("--out", default="ckil-quickstart", help="output folder")
-    q.add_argument("--algo", default="bc", help="algorithm to train")
+    q.add_argument(
+        "--algo", default="ckil", help="algorithm to train (default: CKIL, default configuration)"
+    )
     q.add_argument("--episodes", type=int, default=3, help="expert demonstration episodes")
     q.add_argument("--eval-episodes", type=int, default=100, help="evaluation episodes per policy")
     q.add_argument("--seed", type=int, default=0, help="seed for collection and training")

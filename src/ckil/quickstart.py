@@ -14,7 +14,7 @@ def run_quickstart(
     *,
     episodes: int = 3,
     eval_episodes: int = 100,
-    algo: str = "bc",
+    algo: str = "ckil",
     seed: int = 0,
     progress: bool = True,
 ) -> dict[str, Any]:

@@ -325,64 +325,85 @@ class ConditionalKDE:
         return torch.device(dev)
 
     def _stats_dense(self, balance_points: str) -> BalanceStatistics:
+        """Dense kernel sums with one matrix product per block pair.
+
+        The action factor of K1 depends only on (a'_j, a'_l), so with the data sorted by a'
+        (columns L_b = tuples whose next action is b) and the state factor S1 = exp(-d/2h1):
+
+            Q_b = S1[:, L_b] W[:, L_b]^T,   P_a = c1 sum_b F[a, b] Q_b,   F = action factors
+
+        which costs one n_j x n x n_i product for every action kernel and balance layout. When
+        h3 = h1 the state factors coincide and T = c3 sum_b Q_b is free; otherwise T = K3 W^T
+        is a second product.
+        """
         import torch
 
         dev = self._torch_device()
         f64 = torch.float64
         n, c = self.n_, self.n_actions_
-        S = torch.as_tensor(self.states_, dtype=f64, device=dev)
-        S2 = torch.as_tensor(self.next_states_, dtype=f64, device=dev)
-        act = torch.as_tensor(self.actions_, device=dev)
-        act2 = torch.as_tensor(self.next_actions_, device=dev)
+        order = np.argsort(self.next_actions_, kind="stable")  # data columns grouped by a'
+        counts = np.bincount(self.next_actions_, minlength=c)
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        S = torch.as_tensor(self.states_[order], dtype=f64, device=dev)
+        S2 = torch.as_tensor(self.next_states_[order], dtype=f64, device=dev)
+        act = torch.as_tensor(self.actions_[order], device=dev)
+        cond_S = torch.as_tensor(self.states_, dtype=f64, device=dev)
+        cond_a = torch.as_tensor(self.actions_, device=dev)
+        bal_S = torch.as_tensor(self.next_states_, dtype=f64, device=dev)
         la2 = torch.as_tensor(self.k2_.log_action_table(), dtype=f64, device=dev)
-        la1 = torch.as_tensor(self.k1_.log_action_table(), dtype=f64, device=dev)
+        F = torch.as_tensor(np.exp(self.k1_.log_action_table()), dtype=f64, device=dev)  # F[a, b]
+        with np.errstate(
+            over="ignore"
+        ):  # an overflowing constant gives inf, reported by check_finite
+            c1, c3 = float(np.exp(self.k1_.log_const)), float(np.exp(self.k3_.log_const))
+        same_state_kernel = self.k1_.h == self.k3_.h
         step = max(1, self.max_block // max(n, 1))
 
-        # W rows, block by block over conditioning points i (cached if it fits the budget).
         def w_block(i0: int) -> Any:
             lk = (
-                -0.5 * _sqdist_t(S[i0 : i0 + step], S) / self.k2_.h
-                + la2[act[i0 : i0 + step]][:, act]
+                -0.5 * _sqdist_t(cond_S[i0 : i0 + step], S) / self.k2_.h
+                + la2[cond_a[i0 : i0 + step]][:, act]
             )
             return torch.softmax(lk, dim=1)
 
-        cache = n * n <= self.max_block
-        w_full = w_block(0) if cache and step >= n else None
+        w_cache = w_block(0) if step >= n else None
         all_actions = balance_points == "all_actions"
-        A = torch.zeros((n, c) if all_actions else (n,), dtype=f64, device=dev)
+        A = torch.zeros((n, c), dtype=f64, device=dev)
+        C = torch.zeros((n, c), dtype=f64, device=dev)
         B = torch.zeros(n, dtype=f64, device=dev)
-        C = torch.zeros_like(A)
-        jstep = max(1, step // (c if all_actions else 1))
-        for j0 in range(0, n, jstep):
-            sl = slice(j0, j0 + jstep)
-            d = _sqdist_t(S2[sl], S2)
-            k3 = torch.exp(self.k3_.log_const - 0.5 * d / self.k3_.h)
-            base1 = self.k1_.log_const - 0.5 * d / self.k1_.h
-            if all_actions:
-                k1s = [torch.exp(base1 + la1[a][act2][None, :]) for a in range(c)]
-            else:
-                k1s = [torch.exp(base1 + la1[act2[sl]][:, act2])]
+        for j0 in range(0, n, step):
+            sl = slice(j0, j0 + step)
+            d = _sqdist_t(bal_S[sl], S2)
+            s1 = torch.exp(-0.5 * d / self.k1_.h)
+            k3 = None if same_state_kernel else torch.exp(-0.5 * d / self.k3_.h)
+            del d
             for i0 in range(0, n, step):
-                w = w_full if w_full is not None else w_block(i0)
-                T = k3 @ w.T
+                w = w_cache if w_cache is not None else w_block(i0)
+                Q = torch.stack(
+                    [
+                        s1[:, bounds[b] : bounds[b + 1]] @ w[:, bounds[b] : bounds[b + 1]].T
+                        for b in range(c)
+                    ]
+                )
+                T = c3 * (Q.sum(0) if k3 is None else k3 @ w.T)
+                P = c1 * torch.einsum("ab,bji->aji", F, Q)  # P[a] for every balance action a
                 B[sl] += (T * T).sum(1)
-                for a, k1 in enumerate(k1s):
-                    P = k1 @ w.T
-                    if all_actions:
-                        A[sl, a] += (P * T).sum(1)
-                        C[sl, a] += (P * P).sum(1)
-                    else:
-                        A[sl] += (P * T).sum(1)
-                        C[sl] += (P * P).sum(1)
+                A[sl] += (P * T[None]).sum(2).T
+                C[sl] += (P * P).sum(2).T
         idx, acts = self._balance_layout(balance_points)
+        A_np, C_np = A.cpu().numpy(), C.cpu().numpy()
+        if all_actions:
+            A_j, C_j = A_np.reshape(-1), C_np.reshape(-1)
+        else:
+            A_j, C_j = A_np[np.arange(n), acts], C_np[np.arange(n), acts]
         Bj = B.cpu().numpy()[idx]
         return BalanceStatistics(
             self.next_states_,
             idx,
             acts,
-            A.cpu().numpy().reshape(-1),
+            A_j,
             Bj,
-            C.cpu().numpy().reshape(-1),
+            C_j,
             n,
             "dense",
             n * n * (c if all_actions else 1),

@@ -1,0 +1,167 @@
+"""CKIL speed and memory on the same data, in one run (issue: CKIL, "Done when").
+
+On 15 LunarLander-v3 trajectories it measures, each in a fresh subprocess (so peak memory
+is the child's own maximum resident set size):
+
+* the balance statistics A, B, C alone (bandwidth selection included);
+* a full ``exact`` training run (statistics included);
+* the same number of ``minibatch`` steps (Algorithm 1 as printed);
+* BC with the paper's 10,000 updates;
+
+and then the statistics for 10^5 CartPole-v1 transitions. It prints the ratios
+exact / BC and the absolute times against the targets (exact <= 2x BC and <= 30 s;
+10^5-transition statistics <= 60 s and <= 4 GB).
+
+    python benchmarks/ckil_speed.py [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+
+def _data(env: str, episodes: int):
+    from ckil.data import load_dataset, save_dataset
+    from ckil.experts import collect
+
+    path = f"/tmp/ckil-speed-{env}-{episodes}.npz"
+    if os.path.exists(path):
+        return load_dataset(path)
+    ds = collect(env, "heuristic", episodes, seed=0)
+    save_dataset(ds, path)
+    return ds
+
+
+def part(name: str) -> dict:
+    from ckil.algorithms import make_learner
+    from ckil.algorithms.ckil import CKIL
+    from ckil.data import to_transitions
+
+    if name == "big_stats":
+        ds = _data("CartPole-v1", 200)
+    else:
+        ds = _data("LunarLander-v3", 15)
+    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    out: dict = {"n_steps": ds.n_steps}
+    if name in ("stats", "big_stats"):
+        learner = make_learner("ckil")
+        z = to_transitions(ds).quadruples()
+        import numpy as np
+
+        from ckil.algorithms.base import obs_stats
+
+        mean, std = obs_stats(np.concatenate([z.states, z.next_states]))
+        from ckil.data.transitions import Transitions
+
+        zz = Transitions(
+            (z.states - mean) / std,
+            z.actions,
+            (z.next_states - mean) / std,
+            z.next_actions,
+            z.has_next_action,
+            z.terminated,
+            z.episode,
+            z.timestep,
+            z.is_first,
+            z.n_actions,
+            z.env_id,
+        )
+        assert isinstance(learner, CKIL)
+        bw = learner._bandwidths(zz, len(zz))
+        t_bw = time.perf_counter() - t0
+        st = (
+            learner._kde(bw)
+            .fit(zz.states, zz.actions, zz.next_states, zz.next_actions, zz.n_actions)
+            .balance_statistics(learner.config.balance_points)
+        )
+        out.update(
+            {
+                "n_tuples": len(zz),
+                "backend": st.backend,
+                "nnz": st.nnz,
+                "h1": bw["h1"],
+                "bandwidth_s": t_bw,
+            }
+        )
+    elif name == "exact":
+        fit = make_learner("ckil", mode="exact").fit(ds)
+        out.update({"steps": fit.log.last()["step"] + 1, "backend": fit.log.info.get("backend")})
+    elif name == "minibatch":
+        fit = make_learner("ckil", mode="minibatch").fit(ds)
+        out.update({"steps": fit.log.last()["step"] + 1})
+    elif name == "bc":
+        fit = make_learner("bc", preset="paper").fit(ds)
+        out.update({"steps": fit.log.last()["step"] + 1})
+    out["wall_s"] = time.perf_counter() - t0
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["rss_increase_mb"] = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base_rss) / 1024
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--part", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    os.environ["CKIL_NO_PROGRESS"] = "1"
+    if args.part:
+        import torch
+
+        torch.set_num_threads(args.threads)
+        print(json.dumps(part(args.part)))
+        return 0
+    _data("LunarLander-v3", 15)
+    _data("CartPole-v1", 200)
+    res = {}
+    for name in ("stats", "exact", "minibatch", "bc", "big_stats"):
+        env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+        r = subprocess.run(
+            [sys.executable, __file__, "--part", name, "--threads", str(args.threads)],
+            capture_output=True,
+            text=True,
+            env=env,
+            check=False,
+        )
+        if r.returncode != 0:
+            print(r.stderr, file=sys.stderr)
+            return 1
+        res[name] = json.loads(r.stdout.strip().splitlines()[-1])
+        print(f"{name:10s} {json.dumps(res[name])}", flush=True)
+    ex, bc, big = res["exact"], res["bc"], res["big_stats"]
+    print()
+    print(
+        f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; torch threads {args.threads}"
+    )
+    print("| measurement | data | wall s | peak RSS MB |")
+    print("|---|---|---|---|")
+    for name, label in (
+        ("stats", "statistics A, B, C"),
+        ("exact", "CKIL exact, full training"),
+        ("minibatch", "CKIL minibatch, same steps"),
+        ("bc", "BC, 10,000 updates"),
+        ("big_stats", "statistics, 10^5 transitions"),
+    ):
+        r = res[name]
+        data = f"{r.get('n_tuples', r['n_steps'])} {'tuples' if 'n_tuples' in r else 'steps'}"
+        print(f"| {label} | {data} | {r['wall_s']:.1f} | {r['peak_rss_mb']:.0f} |")
+    print()
+    print(
+        f"exact / BC time ratio: {ex['wall_s'] / bc['wall_s']:.2f} (target <= 2); exact {ex['wall_s']:.1f}s (target <= 30 s)"
+    )
+    print(
+        f"10^5-transition statistics: {big['wall_s']:.1f}s (target <= 60 s), peak RSS {big['peak_rss_mb']:.0f} MB (target <= 4096 MB)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
