@@ -311,6 +311,9 @@ _REGISTRY: dict[str, str] = {
     "ckil": "ckil.algorithms.ckil:CKIL",
     "ckil_tabular": "ckil.algorithms.ckil_tabular:CKILTabular",
     "bc_tabular": "ckil.algorithms.ckil_tabular:BCTabular",
+    "valuedice": "ckil.algorithms.valuedice:ValueDICE",
+    "avril": "ckil.algorithms.avril:AVRIL",
+    "dsfn": "ckil.algorithms.dsfn:DSFN",
 }
 
 

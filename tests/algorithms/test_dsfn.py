@@ -1,0 +1,116 @@
+"""DSFN: each loss and the max-margin QP against slow formulas, learning on CartPole,
+divergence, determinism, save/load and config checks."""
+
+import numpy as np
+import pytest
+import torch
+
+from ckil.algorithms import make_learner
+from ckil.algorithms.dsfn import (
+    dqn_td_loss,
+    expert_feature_expectation,
+    max_margin_weights,
+    successor_td_loss,
+)
+from ckil.errors import ConfigError, DivergenceError
+from ckil.evaluation import evaluate, random_return
+from ckil.experts import collect
+from ckil.policies import load_policy
+
+TINY = {"rounds": 2, "pretrain_steps": 40, "sf_steps": 20, "dqn_steps": 20}
+
+
+def test_expert_feature_expectation_by_hand():
+    # Two episodes: rows given out of order; episode 1 subsampled with stride 2.
+    phi = np.array([[1.0, 0.0], [0.0, 1.0], [2.0, 2.0], [1.0, 1.0], [3.0, 0.0]])
+    episode = np.array([0, 0, 1, 1, 0])
+    timestep = np.array([1, 0, 2, 0, 2])
+    g = 0.5
+    ep0 = phi[1] + g * phi[0] + g**2 * phi[4]
+    ep1 = 2 * phi[3] + 2 * g**2 * phi[2]  # gaps 2, and the last gets the median gap 2
+    want = (1 - g) * (ep0 + ep1) / 2
+    np.testing.assert_allclose(expert_feature_expectation(phi, episode, timestep, g), want)
+
+
+def test_successor_and_dqn_td_losses_match_slow_formulas():
+    g = 0.9
+    mu_sa = np.array([[1.0, 2.0], [0.5, -1.0]])
+    phi_sa = np.array([[0.2, 0.4], [1.0, 0.0]])
+    mu_next = np.array([[[1.0, 0.0], [0.0, 1.0]], [[2.0, 2.0], [-1.0, 3.0]]])
+    pi_next = np.array([[0.25, 0.75], [1.0, 0.0]])
+    done = np.array([0.0, 1.0])
+    slow = 0.0
+    for i in range(2):
+        boot = sum(pi_next[i, b] * mu_next[i, b] for b in range(2))
+        target = (1 - g) * phi_sa[i] + g * (1 - done[i]) * boot
+        slow += ((mu_sa[i] - target) ** 2).sum()
+    got = successor_td_loss(*(torch.tensor(x) for x in (mu_sa, phi_sa, mu_next, pi_next, done)), g)
+    assert got.item() == pytest.approx(slow / 4)
+
+    q_sa = np.array([1.0, -0.5])
+    r = np.array([0.3, 0.1])
+    q_next = np.array([[0.2, 0.8], [5.0, 1.0]])
+    slow = ((1.0 - (0.3 + g * 0.8)) ** 2 + (-0.5 - 0.1) ** 2) / 2
+    got = dqn_td_loss(*(torch.tensor(x) for x in (q_sa, r, q_next, done)), g)
+    assert got.item() == pytest.approx(slow)
+
+
+def test_max_margin_matches_brute_force_primal():
+    rng = np.random.default_rng(0)
+    mu_e = np.array([1.0, 2.0])
+    mus = mu_e - np.array([[1.0, 0.2], [0.3, 1.0], [0.8, 0.9]]) + 0.01 * rng.normal(size=(3, 2))
+    w, t, lam = max_margin_weights(mu_e, mus)
+    theta = np.linspace(0, 2 * np.pi, 200_001)
+    cand = np.stack([np.cos(theta), np.sin(theta)], 1)
+    margins = (cand @ (mu_e - mus).T).min(axis=1)
+    best = int(np.argmax(margins))
+    # The grid's best is a lower bound, within its resolution of the optimum.
+    assert margins[best] - 1e-9 <= t <= margins[best] + 1e-4
+    assert np.linalg.norm(w) == pytest.approx(1.0)
+    assert (w @ (mu_e - mus).T).min() == pytest.approx(t, abs=1e-7)  # w attains t
+    np.testing.assert_allclose(w, cand[best], atol=1e-3)
+    assert lam.sum() == pytest.approx(1.0) and (lam >= 0).all()
+    # One policy: w points from μ_0 to μ_E.
+    w1, t1, _ = max_margin_weights(mu_e, mu_e[None] - np.array([[3.0, 4.0]]))
+    np.testing.assert_allclose(w1, [0.6, 0.8])
+    assert t1 == pytest.approx(5.0)
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    return collect("CartPole-v1", "heuristic", 3, seed=0)
+
+
+def test_dsfn_beats_random_on_cartpole(cartpole):
+    fit = make_learner("dsfn", rounds=2, pretrain_steps=1500, sf_steps=400, dqn_steps=2000).fit(
+        cartpole
+    )
+    info = fit.log.info
+    assert info["n_policies"] == len(info["rounds"]) == 2
+    assert len(info["feature_distance"]) == 3  # π_0 and two DQN policies
+    assert {"pretrain_ce", "pretrain_mse"} <= set(fit.log.records[0])
+    learned = evaluate(fit.policy, "CartPole-v1", 10)
+    assert learned.mean > random_return("CartPole-v1", 10).mean + 100
+
+
+def test_dsfn_divergence_is_reported(cartpole):
+    with pytest.raises(DivergenceError, match="term '"):
+        make_learner("dsfn", **{**TINY, "pretrain_lr": 1e25}).fit(cartpole)
+
+
+def test_dsfn_deterministic_and_save_load(cartpole, tmp_path):
+    for output in ("last", "closest"):
+        p1 = make_learner("dsfn", **TINY, output=output, seed=2).fit(cartpole).policy
+        p2 = make_learner("dsfn", **TINY, output=output, seed=2).fit(cartpole).policy
+        obs = cartpole.episodes[0].observations[:50]
+        np.testing.assert_array_equal(p1.scores(obs), p2.scores(obs))
+    loaded = load_policy(p1.save(tmp_path / "dsfn.safetensors"))
+    assert loaded.algo == "dsfn"
+    np.testing.assert_allclose(loaded.scores(obs), p1.scores(obs), rtol=1e-6)
+
+
+def test_dsfn_rejects_bad_config():
+    with pytest.raises(ConfigError, match="output"):
+        make_learner("dsfn", output="mixture")
+    with pytest.raises(ConfigError, match="rounds"):
+        make_learner("dsfn", rounds=0)

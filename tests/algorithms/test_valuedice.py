@@ -1,0 +1,88 @@
+"""ValueDICE (offline): the objective on a hand-made batch, absorbing states, learning on
+CartPole, divergence, determinism, save/load and config checks."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from ckil.algorithms import make_learner
+from ckil.algorithms.valuedice import orthogonal_regularization, valuedice_objective
+from ckil.errors import ConfigError, DivergenceError
+from ckil.evaluation import evaluate, random_return
+from ckil.experts import collect
+from ckil.policies import load_policy
+
+
+def test_valuedice_objective_matches_slow_formula():
+    nu_e = [0.5, -1.0, 2.0, 0.1]
+    nu_next = [0.2, 0.3, -0.4, 1.0]
+    nu_init = [1.0, 0.0, -2.0, 0.5]
+    gamma = 0.9
+    j = valuedice_objective(
+        torch.tensor(nu_e), torch.tensor(nu_next), torch.tensor(nu_init), gamma
+    ).item()
+    diffs = [e - gamma * nx for e, nx in zip(nu_e, nu_next)]
+    slow = math.log(sum(math.exp(x) for x in diffs) / 4) - (1 - gamma) * sum(nu_init) / 4
+    assert j == pytest.approx(slow, rel=1e-6)
+
+
+def test_orthogonal_regularization_matches_slow_formula():
+    torch.manual_seed(0)
+    layers = [nn.Linear(3, 4), nn.Linear(4, 2)]
+    got = orthogonal_regularization(layers, 1e-4).item()
+    slow = 0.0
+    for layer in layers:
+        w = layer.weight.detach().numpy()
+        for i in range(w.shape[0]):
+            for k in range(w.shape[0]):
+                if i != k:
+                    slow += float(np.dot(w[i], w[k])) ** 2
+    assert got == pytest.approx(1e-4 * slow, rel=1e-5)
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    return collect("CartPole-v1", "heuristic", 3, seed=0)
+
+
+def test_valuedice_beats_random_on_cartpole(cartpole):
+    fit = make_learner("valuedice", steps=1500).fit(cartpole)
+    assert {"J", "grad_penalty", "orth_reg"} <= set(fit.log.records[-1])
+    learned = evaluate(fit.policy, "CartPole-v1", 10)
+    assert learned.mean > random_return("CartPole-v1", 10).mean + 100
+
+
+def test_valuedice_adds_absorbing_transitions_for_true_terminals():
+    ds = collect("Acrobot-v1", "heuristic", 2, seed=0)
+    n_term = sum(ep.terminated for ep in ds.episodes)
+    assert n_term > 0
+    fit = make_learner("valuedice", steps=5, grad_penalty_mode="none").fit(ds)
+    assert fit.log.info["absorbing_transitions"] == n_term
+    # CartPole's heuristic episodes end by the time limit: no absorbing state.
+    cp = collect("CartPole-v1", "heuristic", 1, seed=0)
+    assert make_learner("valuedice", steps=5).fit(cp).log.info["absorbing_transitions"] == 0
+
+
+def test_valuedice_divergence_is_reported(cartpole):
+    with pytest.raises(DivergenceError, match="term '"):
+        make_learner("valuedice", steps=50, nu_lr=1e25).fit(cartpole)
+
+
+def test_valuedice_deterministic_and_save_load(cartpole, tmp_path):
+    p1 = make_learner("valuedice", steps=20, seed=5).fit(cartpole).policy
+    p2 = make_learner("valuedice", steps=20, seed=5).fit(cartpole).policy
+    obs = cartpole.episodes[0].observations[:50]
+    np.testing.assert_array_equal(p1.action_probabilities(obs), p2.action_probabilities(obs))
+    loaded = load_policy(p1.save(tmp_path / "vd.safetensors"))
+    assert loaded.algo == "valuedice"
+    np.testing.assert_allclose(loaded.action_probabilities(obs), p1.action_probabilities(obs))
+
+
+def test_valuedice_rejects_bad_config():
+    with pytest.raises(ConfigError, match="grad_penalty_mode"):
+        make_learner("valuedice", grad_penalty_mode="replay")
+    with pytest.raises(ConfigError, match="gumbel_temperature"):
+        make_learner("valuedice", gumbel_temperature=0.0)
