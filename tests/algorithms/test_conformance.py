@@ -24,6 +24,7 @@ from ckil.policies import load_policy
 # Per-algorithm options that keep the conformance fits small; merged over the step override.
 CONFORMANCE_OVERRIDES: dict[str, dict[str, object]] = {
     "bc": {"batch_size": 16},
+    "dsfn": {"rounds": 1, "pretrain_steps": 30, "sf_steps": 20, "dqn_steps": 20},
 }
 # Algorithms whose fitted policy does not depend on the seed.
 SEED_INDEPENDENT: set[str] = set()
