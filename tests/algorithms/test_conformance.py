@@ -28,6 +28,7 @@ CONFORMANCE_OVERRIDES: dict[str, dict[str, object]] = {
     "ckil_tabular": {"bins": 4},
     "bc_tabular": {"bins": 4},
     "ckil": {"batch_size": 16},
+    "dsfn": {"rounds": 1, "pretrain_steps": 30, "sf_steps": 20, "dqn_steps": 20},
 }
 # Algorithms whose fitted policy does not depend on the seed.
 SEED_INDEPENDENT: set[str] = {"ckil_tabular", "bc_tabular"}
