@@ -37,6 +37,7 @@ __all__ = [
     "TrainingLog",
     "as_transitions",
     "available_algorithms",
+    "check_bounded",
     "config_from_dict",
     "config_to_dict",
     "get_learner_class",
@@ -189,6 +190,19 @@ def check_finite(algo: str, step: int, terms: Mapping[str, float]) -> None:
             )
 
 
+def check_bounded(algo: str, step: int, term: str, value: float, limit: float) -> None:
+    """Raise :class:`DivergenceError` when ``|value|`` exceeds ``limit``.
+
+    For terms that can run away while staying finite (a critic's Q-values, an energy), so
+    that a diverging run stops with the term's name instead of ending as a useless policy.
+    """
+    if not math.isfinite(float(value)) or abs(float(value)) > limit:
+        raise DivergenceError(
+            f"{algo}: training diverged at update {step}: term '{term}' reached "
+            f"{float(value):.4g} (limit {limit:g}); lower the learning rate or check the data"
+        )
+
+
 def train_loop(
     algo: str,
     n_steps: int,
@@ -311,6 +325,9 @@ _REGISTRY: dict[str, str] = {
     "ckil": "ckil.algorithms.ckil:CKIL",
     "ckil_tabular": "ckil.algorithms.ckil_tabular:CKILTabular",
     "bc_tabular": "ckil.algorithms.ckil_tabular:BCTabular",
+    "edm": "ckil.algorithms.edm:EDM",
+    "iq_learn": "ckil.algorithms.iq_learn:IQLearn",
+    "rcal": "ckil.algorithms.rcal:RCAL",
 }
 
 
