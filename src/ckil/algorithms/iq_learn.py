@@ -87,7 +87,10 @@ class IQLearnConfig:
         low_open=True,
     )
     chi2_alpha: float = option(
-        0.5, "chi-squared coefficient: the penalty is mean r^2 / (4 chi2_alpha)", low=0, low_open=True
+        0.5,
+        "chi-squared coefficient: the penalty is mean r^2 / (4 chi2_alpha)",
+        low=0,
+        low_open=True,
     )
     normalize_obs: bool = option(True, "standardise observations with the data's mean and std")
     max_abs_q: float = option(

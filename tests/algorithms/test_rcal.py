@@ -1,0 +1,110 @@
+"""RCAL: loss against a slow formula, learning, divergence."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ckil.algorithms import make_learner
+from ckil.algorithms.rcal import rcal_loss
+from ckil.cli import main
+from ckil.data import save_dataset
+from ckil.errors import ConfigError, DivergenceError
+from ckil.evaluation import evaluate, random_return
+from ckil.experts import collect
+from ckil.policies import load_policy
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    return collect("CartPole-v1", "heuristic", 3, seed=0)
+
+
+def slow_rcal_loss(f, fn, a, d, gamma, lam, kind):
+    def V(row):
+        if kind == "logsumexp":
+            return math.log(sum(math.exp(x) for x in row))
+        z = sum(math.exp(x) for x in row)
+        return sum(math.exp(x) / z * x for x in row)
+
+    n = len(a)
+    ce = sum(math.log(sum(math.exp(x) for x in f[i])) - f[i][a[i]] for i in range(n)) / n
+    r = [f[i][a[i]] - gamma * (1 - d[i]) * V(fn[i]) for i in range(n)]
+    sparsity = sum(abs(x) for x in r) / n
+    return ce + lam * sparsity, ce, sparsity
+
+
+def _t(f, fn, a, d):
+    return (
+        torch.tensor(f, dtype=torch.float64),
+        torch.tensor(fn, dtype=torch.float64),
+        torch.tensor(a),
+        torch.tensor(d, dtype=torch.float64),
+    )
+
+
+def test_loss_by_hand():
+    # f(s) = (1, 0), a = 0, f(s') = (0, 0), gamma 0.5, lambda 0.1:
+    # CE = log(1 + e^-1); V(s') = log 2 (soft max) or 0 (softmax mean); R = 1 - 0.5 V.
+    ce = math.log(1 + math.exp(-1))
+    args = _t([[1.0, 0.0]], [[0.0, 0.0]], [0], [0.0])
+    out = rcal_loss(*args, gamma=0.5, reward_reg=0.1)
+    assert out["ce"].item() == pytest.approx(ce)
+    assert out["loss"].item() == pytest.approx(ce + 0.1 * (1 - 0.5 * math.log(2)))
+    out = rcal_loss(*args, gamma=0.5, reward_reg=0.1, next_value="softmax_mean")
+    assert out["loss"].item() == pytest.approx(ce + 0.1 * 1.0)
+    # A terminal s' contributes no value at all.
+    out = rcal_loss(*_t([[1.0, 0.0]], [[9.0, 9.0]], [0], [1.0]), gamma=0.5, reward_reg=0.1)
+    assert out["reward_abs"].item() == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("kind", ["logsumexp", "softmax_mean"])
+def test_loss_matches_slow_formula(kind):
+    f = [[0.3, -1.2, 0.5], [2.0, 0.1, -0.4], [-0.5, 0.0, 0.5]]
+    fn = [[1.0, 0.2, -0.1], [0.0, -2.0, 3.0], [0.4, 0.4, 0.4]]
+    a, d = [1, 0, 2], [0.0, 1.0, 0.0]
+    out = rcal_loss(*_t(f, fn, a, d), gamma=0.99, reward_reg=0.01, next_value=kind)
+    got = [out[k].item() for k in ("loss", "ce", "reward_abs")]
+    assert got == pytest.approx(slow_rcal_loss(f, fn, a, d, 0.99, 0.01, kind), rel=1e-9)
+
+
+def test_beats_random_on_cartpole(cartpole):
+    fit = make_learner("rcal", steps=1500).fit(cartpole)
+    assert {"ce", "reward_abs"} <= set(fit.log.records[-1])
+    learned = evaluate(fit.policy, "CartPole-v1", 20)
+    assert learned.mean > random_return("CartPole-v1", 20).mean + 100
+
+
+def test_absurd_learning_rate_is_reported(cartpole):
+    with pytest.raises(DivergenceError, match="logits"):
+        make_learner("rcal", lr=1e4, steps=100).fit(cartpole)
+
+
+def test_deterministic_and_save_load(cartpole, tmp_path):
+    a = make_learner("rcal", steps=50, seed=3).fit(cartpole).policy
+    b = make_learner("rcal", steps=50, seed=3).fit(cartpole).policy
+    c = make_learner("rcal", steps=50, seed=4).fit(cartpole).policy
+    obs = cartpole.episodes[0].observations[:50]
+    assert np.array_equal(a.scores(obs), b.scores(obs))
+    assert not np.array_equal(a.scores(obs), c.scores(obs))
+    loaded = load_policy(a.save(tmp_path / "rcal.safetensors"))
+    assert loaded.algo == "rcal"
+    assert np.allclose(loaded.action_probabilities(obs), a.action_probabilities(obs))
+    assert np.array_equal(loaded.predict(obs), a.predict(obs))
+
+
+@pytest.mark.parametrize(
+    "bad", [{"next_value": "max"}, {"reward_reg": -1.0}, {"gamma": 2.0}, {"batch_size": 0}]
+)
+def test_rejects_bad_config(bad):
+    with pytest.raises(ConfigError):
+        make_learner("rcal", **bad)
+
+
+def test_cli_train(cartpole, tmp_path):
+    data = save_dataset(cartpole, tmp_path / "d.npz")
+    out = tmp_path / "p.safetensors"
+    argv = ["train", "--algo", "rcal", "--data", str(data), "--out", str(out), "--steps", "20"]
+    assert main([*argv, "--next-value", "softmax_mean", "--no-progress"]) == 0
+    assert load_policy(out).config["next_value"] == "softmax_mean"
