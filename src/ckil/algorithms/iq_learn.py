@@ -44,12 +44,18 @@ Defaults and deviations from the reference code
 * State normalisation: observations are standardised with the data's mean and std
   (``normalize_obs``); the reference does not normalise. The ``paper_*`` presets turn it off.
 * Number of updates: the reference runs 1e5 (CartPole), 2e5 (Acrobot) and 1e6
-  (LunarLander) updates. The default here is 20,000: on 3 heuristic-expert CartPole
-  trajectories the loss and the evaluation return had levelled off by then (see the
-  issue notes); the ``paper_*`` presets restore the reference counts.
+  (LunarLander) updates. The default here is 20,000. Measured on 3 heuristic-expert
+  trajectories (training seed 0, 30 evaluation episodes per checkpoint): CartPole returned
+  330 / 466 / 500 / 500 / 500 / 500 after 1k / 2k / 5k / 10k / 20k / 50k updates, so it has
+  converged by 5k; Acrobot (alpha 0.01) returned -85 / -116 / -89 / -135 / -86 after
+  1k / 2k / 5k / 10k / 20k updates, i.e. it fluctuates from 1k on without a trend that more
+  updates would fix. 20,000 leaves a margin of 4x over CartPole's convergence at a fifth of
+  the reference's cost; the ``paper_*`` presets restore the reference counts.
 * Critic divergence: besides the non-finite check of every logged term, max |Q| over the
   minibatch is checked every update against ``max_abs_q``; exceeding it raises
   :class:`~ckil.errors.DivergenceError` naming the critic (no clamping, which would hide it).
+  In the runs above max |Q| stayed below 1.3 (it grows slowly, as nothing but the
+  chi-squared term pins its level), so the default limit 1e4 only catches real divergence.
 """
 
 from __future__ import annotations
