@@ -96,45 +96,45 @@ def main() -> None:
             f"| {env} | expert ({args.expert}) | {expert.mean:.1f} ± {expert.std:.1f} (episodes) | – |"
         )
         rows.append(f"| {env} | random | {rand.mean:.1f} ± {rand.std:.1f} (episodes) | – |")
+        # Seed-major order: an interrupted run has the same number of seeds for every algorithm.
+        for seed in range(args.seeds):
+            for algo in algos:
+                key = (algo, env, seed)
+                if key in done:
+                    continue
+                try:
+                    fit = make_learner(algo, seed=seed, **ENV_OVERRIDES.get((algo, env), {})).fit(
+                        data
+                    )
+                    r = evaluate(fit.policy, env, args.episodes)
+                    rec = {
+                        "algo": algo,
+                        "env": env,
+                        "seed": seed,
+                        "return": r.mean,
+                        "return_std": r.std,
+                        "wall_time_s": fit.wall_time_s,
+                    }
+                    print(
+                        f"  {algo} seed {seed}: return {r.mean:.1f}, train {fit.wall_time_s:.1f}s",
+                        flush=True,
+                    )
+                except CkilError as err:
+                    rec = {"algo": algo, "env": env, "seed": seed, "error": str(err)}
+                    print(f"  {algo} seed {seed}: FAILED {err}", flush=True)
+                done[key] = rec
+                with out.open("a") as fh:
+                    fh.write(json.dumps(rec) + "\n")
         for algo in algos:
             overrides = ENV_OVERRIDES.get((algo, env), {})
-            returns, walls, notes = [], [], []
-            for seed in range(args.seeds):
-                key = (algo, env, seed)
-                if key not in done:
-                    try:
-                        fit = make_learner(algo, seed=seed, **overrides).fit(data)
-                        r = evaluate(fit.policy, env, args.episodes)
-                        rec = {
-                            "algo": algo,
-                            "env": env,
-                            "seed": seed,
-                            "return": r.mean,
-                            "return_std": r.std,
-                            "wall_time_s": fit.wall_time_s,
-                        }
-                    except CkilError as err:
-                        rec = {"algo": algo, "env": env, "seed": seed, "error": str(err)}
-                    done[key] = rec
-                    with out.open("a") as fh:
-                        fh.write(json.dumps(rec) + "\n")
-                rec = done[key]
-                if "error" in rec:
-                    notes.append(f"seed {seed}: {rec['error']}")
-                    print(f"  {algo} seed {seed}: FAILED {rec['error']}", flush=True)
-                    continue
-                returns.append(rec["return"])
-                walls.append(rec["wall_time_s"])
-                print(
-                    f"  {algo} seed {seed}: return {rec['return']:.1f}, train {rec['wall_time_s']:.1f}s",
-                    flush=True,
-                )
-            ret = fmt(returns) if returns else "failed"
-            wall = f"{np.mean(walls):.1f}" if walls else "–"
-            extra = f" ({len(notes)} of {args.seeds} seeds failed)" if notes else ""
-            rows.append(
-                f"| {env} | {algo}{' ' + json.dumps(overrides) if overrides else ''} | {ret}{extra} | {wall} |"
-            )
+            recs = [done[(algo, env, seed)] for seed in range(args.seeds)]
+            ok = [r for r in recs if "error" not in r]
+            ret = fmt([r["return"] for r in ok]) if ok else "failed"
+            wall = f"{np.mean([r['wall_time_s'] for r in ok]):.1f}" if ok else "–"
+            failed = len(recs) - len(ok)
+            extra = f" ({failed} of {args.seeds} seeds failed)" if failed else ""
+            label = algo + (" " + json.dumps(overrides) if overrides else "")
+            rows.append(f"| {env} | {label} | {ret}{extra} | {wall} |")
 
     print()
     print(
