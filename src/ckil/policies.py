@@ -80,7 +80,7 @@ class _PolicyBase:
         return self.action_probabilities(obs)
 
     def action_probabilities(self, obs: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+        raise TypeError(f"{type(self).__name__} must define action_probabilities")
 
     def predict(
         self, obs: np.ndarray, deterministic: bool = True, rng: np.random.Generator | None = None
