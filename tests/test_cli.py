@@ -249,7 +249,7 @@ def test_unknown_algorithm(capsys, tmp_path, demo_file):
         "--out",
         str(tmp_path / "p.safetensors"),
     )
-    assert "unknown algorithm 'nope'; available: bc" in line
+    assert "unknown algorithm 'nope'; available: " in line and "bc" in line
 
 
 def test_data_not_matching_the_environment(capsys, tmp_path):
