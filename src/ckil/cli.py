@@ -21,7 +21,7 @@ from ckil.errors import CkilError
 EXIT_USAGE = 2
 
 # Modules that add sub-commands: each defines add_commands(subparsers, common, formatter).
-_EXTRA_COMMANDS: list[str] = ["ckil.bench.cli"]
+_EXTRA_COMMANDS: list[str] = ["ckil.bench.cli", "ckil.experts.cli"]
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -360,15 +360,18 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         help="environment id or alias (cartpole, acrobot, lunarlander, mountaincar)",
     )
     c.add_argument(
-        "--expert", default="heuristic", help="heuristic | random | sb3:[algo:]PATH | policy:PATH"
+        "--expert",
+        default="heuristic",
+        help="zoo | heuristic | random | sb3:[algo:]PATH | policy:PATH",
     )
     c.add_argument("--episodes", type=int, default=10, help="number of episodes")
     c.add_argument("--seed", type=int, default=0, help="episode i resets with seed SEED+i")
     c.add_argument(
         "--epsilon",
         type=float,
-        default=0.0,
-        help="probability of replacing an action by a random one",
+        default=None,
+        help="probability of replacing an action by a random one (default: 0.05 for "
+        "--expert zoo on MountainCar-v0, the paper's perturbed heuristic; else 0)",
     )
     c.add_argument(
         "--sample",
@@ -411,7 +414,9 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="roll out a saved policy or an expert", formatter_class=fmt)
     e.add_argument("--policy", default=None, help="policy file written by ckil train")
     e.add_argument(
-        "--expert", default=None, help="evaluate an expert instead (heuristic, random, sb3:PATH)"
+        "--expert",
+        default=None,
+        help="evaluate an expert instead (zoo, heuristic, random, sb3:PATH)",
     )
     e.add_argument("--env", required=True, help="environment id or alias")
     e.add_argument("--episodes", type=int, default=300, help="number of evaluation episodes")

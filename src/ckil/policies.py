@@ -141,7 +141,9 @@ _ACTIVATIONS = ("relu", "elu", "tanh")
 class MLPPolicy(_PolicyBase):
     """A categorical policy from an MLP over (optionally standardised) observations.
 
-    ``logits = net((obs - obs_mean) / obs_std) / temperature``. For policies read out from
+    ``logits = net((obs - obs_mean) / obs_std) / temperature``; with ``obs_clip = c`` the
+    standardised observation is first clipped to ``[-c, c]`` (as SB3's VecNormalize does;
+    ``None``, the default, clips nothing). For policies read out from
     Q-values (IQ-Learn, AVRIL, ...) ``net`` outputs Q and ``temperature`` is the soft-max
     temperature; the deterministic action is ``argmax Q`` either way.
     """
@@ -160,6 +162,7 @@ class MLPPolicy(_PolicyBase):
         algo: str | None = None,
         config: dict[str, Any] | None = None,
         net: Any = None,
+        obs_clip: float | None = None,
     ) -> None:
         import torch
         from torch import nn
@@ -171,6 +174,9 @@ class MLPPolicy(_PolicyBase):
         self.hidden = tuple(int(h) for h in hidden)
         self.activation = activation
         self.temperature = float(temperature)
+        self.obs_clip = None if obs_clip is None else float(obs_clip)
+        if self.obs_clip is not None and not self.obs_clip > 0:
+            raise ValueError(f"obs_clip must be > 0 or None, got {obs_clip}")
         self.algo = algo
         self.config = dict(config or {})
         self.net = (
@@ -186,7 +192,10 @@ class MLPPolicy(_PolicyBase):
 
     # -------------------------------------------------------------- torch side
     def normalize(self, x: Any) -> Any:
-        return (x - self.obs_mean) / self.obs_std
+        z = (x - self.obs_mean) / self.obs_std
+        if self.obs_clip is not None:
+            z = z.clamp(-self.obs_clip, self.obs_clip)
+        return z
 
     def logits_t(self, x: Any) -> Any:
         """Torch logits of a float32 tensor batch (differentiable)."""
@@ -222,6 +231,7 @@ class MLPPolicy(_PolicyBase):
             "hidden": list(self.hidden),
             "activation": self.activation,
             "temperature": self.temperature,
+            "obs_clip": self.obs_clip,
         }
 
     def _tensors(self) -> dict[str, Any]:
@@ -247,6 +257,7 @@ class MLPPolicy(_PolicyBase):
             spec.get("temperature", 1.0),
             algo,
             config,
+            obs_clip=spec.get("obs_clip"),
         )
         state = {k[len("net.") :]: v for k, v in tensors.items() if k.startswith("net.")}
         pol.net.load_state_dict(state)

@@ -2,6 +2,11 @@
 
 Expert names
 ------------
+``zoo``
+    The shipped expert of the paper's setup (:mod:`ckil.experts.zoo`): a trained DQN / A2C /
+    PPO network for CartPole-v1 / Acrobot-v1 / LunarLander-v3 and, for MountainCar-v0, the
+    heuristic perturbed with epsilon = 0.05 -- ``collect`` applies that epsilon when its
+    ``epsilon`` argument is left at ``None`` (see :func:`ckil.experts.zoo.zoo_epsilon`).
 ``heuristic``
     The built-in rule for the environment (:mod:`ckil.experts.heuristics`).
 ``sb3:[algo:]PATH``
@@ -28,6 +33,10 @@ def get_expert(name: str, env_id: str) -> Any:
     from ckil.experts.heuristics import HEURISTICS, HeuristicExpert
 
     env_id = resolve_env_id(env_id)
+    if name == "zoo":
+        from ckil.experts.zoo import load_zoo_expert
+
+        return load_zoo_expert(env_id)
     if name == "heuristic":
         if env_id not in HEURISTICS:
             raise CkilError(
@@ -46,7 +55,7 @@ def get_expert(name: str, env_id: str) -> Any:
         from ckil.policies import load_policy
 
         return load_policy(name.split(":", 1)[1])
-    raise CkilError(f"unknown expert {name!r}; use heuristic, random, sb3:PATH or policy:PATH")
+    raise CkilError(f"unknown expert {name!r}; use zoo, heuristic, random, sb3:PATH or policy:PATH")
 
 
 def collect(
@@ -55,7 +64,7 @@ def collect(
     n_episodes: int = 10,
     seed: int = 0,
     *,
-    epsilon: float = 0.0,
+    epsilon: float | None = None,
     deterministic: bool = True,
     n_envs: int = 16,
     progress: bool = False,
@@ -63,11 +72,16 @@ def collect(
     """Roll out ``expert`` for ``n_episodes`` (episode i resets with seed ``seed + i``).
 
     ``epsilon`` replaces each action by a uniformly random one with that probability (the
-    paper's MountainCar data uses 0.05). The same arguments always give the same dataset.
+    paper's MountainCar data uses 0.05). ``None`` (the default) means the expert's own
+    perturbation: 0.05 for ``expert="zoo"`` on MountainCar-v0, 0 otherwise. The same
+    arguments always give the same dataset.
     """
     from ckil.evaluation import rollout
+    from ckil.experts.zoo import zoo_epsilon
 
     env_id = resolve_env_id(env_id)
+    if epsilon is None:
+        epsilon = zoo_epsilon(env_id) if expert == "zoo" else 0.0
     name = expert if isinstance(expert, str) else type(expert).__name__
     pol = get_expert(expert, env_id) if isinstance(expert, str) else expert
     _, _, traces = rollout(
