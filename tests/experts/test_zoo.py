@@ -77,6 +77,7 @@ def test_card_describes_the_shipped_file(env_id):
         assert card["epsilon"] == 0.05
         return
     assert card["conversion_check"]["agreement"] >= 0.999
+    assert card["conversion_check"]["perturbed_agreement"] >= 0.999
     pol = load_policy(zoo_file(env_id))
     assert list(pol.hidden) == card["network"]["hidden"]
     assert pol.activation == card["network"]["activation"]
@@ -166,13 +167,29 @@ def test_train_resumes_from_checkpoint(tmp_path):
     logs: list[str] = []
     kw = dict(checkpoint_every=512, progress=False, log=logs.append, eval_episodes=3)
     first = train_expert("CartPole-v1", tmp_path, total_steps=1024, **kw)
-    assert first["training_steps"] == 1024 and first["resumed_from_step"] == 0
+    assert first["training_steps"] == 1024
+    assert [(g["from_step"], g["to_step"]) for g in first["training_segments"]] == [(0, 1024)]
     ck = load_checkpoint(tmp_path / "CartPole-v1" / "checkpoint.pt")
     assert ck["num_timesteps"] == 1024 and ck["replay"]["pos"] == 1024
     second = train_expert("CartPole-v1", tmp_path, total_steps=2048, **kw)
-    assert second["resumed_from_step"] == 1024 and second["training_steps"] == 2048
+    assert second["training_steps"] == 2048
+    segs = [(g["from_step"], g["to_step"]) for g in second["training_segments"]]
+    assert segs == [(0, 1024), (1024, 2048)]
     assert any("resuming CartPole-v1" in m for m in logs)
     card = json.loads((tmp_path / "CartPole-v1" / "CartPole-v1.json").read_text())
     assert card["training_steps"] == 2048
     with pytest.raises(CkilError, match="other hyperparameters or seed"):
         train_expert("CartPole-v1", tmp_path, total_steps=4096, seed=5, **kw)
+
+
+def test_experts_cli_list_and_errors(capsys, monkeypatch):
+    from ckil.cli import main
+
+    assert main(["experts", "list", "--json"]) == 0
+    cards = json.loads(capsys.readouterr().out)["experts"]
+    assert sorted(cards) == sorted(ZOO_ENVS)
+    assert main(["experts", "train", "MountainCar-v0", "--no-progress"]) == 2
+    assert "no zoo hyperparameters for MountainCar-v0" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    assert main(["experts", "train", "cartpole", "--no-progress"]) == 2
+    assert "[sb3] extra" in capsys.readouterr().err

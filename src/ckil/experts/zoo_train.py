@@ -130,7 +130,9 @@ def _rms(env: Any) -> tuple[Any, Any]:
     return env.obs_rms, env.ret_rms
 
 
-def _checkpoint_state(model: Any, cfg: dict[str, Any], seed: int) -> dict[str, Any]:
+def _checkpoint_state(
+    model: Any, cfg: dict[str, Any], seed: int, segments: list[list[float]]
+) -> dict[str, Any]:
     from stable_baselines3.common.vec_env import VecNormalize
 
     state: dict[str, Any] = {
@@ -138,6 +140,7 @@ def _checkpoint_state(model: Any, cfg: dict[str, Any], seed: int) -> dict[str, A
         "format_version": CHECKPOINT_VERSION,
         "config": json.dumps(cfg, sort_keys=True),
         "seed": int(seed),
+        "segments": [[float(x) for x in seg] for seg in segments],
         "num_timesteps": int(model.num_timesteps),
         "n_updates": int(getattr(model, "_n_updates", 0)),
         "episode_num": int(getattr(model, "_episode_num", 0)),
@@ -172,12 +175,16 @@ def _checkpoint_state(model: Any, cfg: dict[str, Any], seed: int) -> dict[str, A
     return state
 
 
-def save_checkpoint(model: Any, cfg: dict[str, Any], seed: int, path: Path) -> None:
+def save_checkpoint(
+    model: Any, cfg: dict[str, Any], seed: int, path: Path, segments: list[list[float]]
+) -> None:
+    """Write the checkpoint atomically. ``segments`` lists ``[start_step, end_step,
+    wall_seconds]`` of every training call so far (the card reports them)."""
     import torch
 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(_checkpoint_state(model, cfg, seed), tmp)
+    torch.save(_checkpoint_state(model, cfg, seed, segments), tmp)
     os.replace(tmp, path)
 
 
@@ -339,8 +346,9 @@ def check_conversion(
     model: Any, policy: Any, env_id: str, n_episodes: int = 20, seed: int = 50_000
 ) -> dict[str, Any]:
     """Compare the SB3 model's deterministic actions with the converted policy's on the
-    states of ``n_episodes`` epsilon-0.2 rollouts of the converted policy (raw states for
-    ckil, VecNormalize-d states for SB3)."""
+    states of ``n_episodes`` epsilon-0.2 rollouts of the converted policy, and on four
+    Gaussian perturbations of each (noise: half the per-dimension std of the visited
+    states). ckil gets raw states, SB3 VecNormalize-d ones."""
     from stable_baselines3.common.vec_env import VecNormalize
 
     from ckil.experts.collect import collect
@@ -348,11 +356,23 @@ def check_conversion(
     ds = collect(env_id, policy, n_episodes, seed, epsilon=0.2)
     obs = np.concatenate([ep.observations for ep in ds.episodes])
     env: Any = model.get_env()
-    x: Any = env.normalize_obs(obs) if isinstance(env, VecNormalize) else obs
-    ref, _ = model.predict(x.astype(np.float32), deterministic=True)
-    got = policy.predict(obs)
-    agree = float(np.mean(np.asarray(ref).reshape(-1) == got))
-    return {"states": int(obs.shape[0]), "episodes": n_episodes, "agreement": agree}
+    rng = np.random.default_rng(seed)
+    noisy = np.concatenate([obs] * 4) + rng.normal(size=(4 * len(obs), obs.shape[1])) * (
+        0.5 * obs.std(axis=0)
+    )
+
+    def agreement(raw: np.ndarray) -> float:
+        x: Any = env.normalize_obs(raw) if isinstance(env, VecNormalize) else raw
+        ref, _ = model.predict(np.asarray(x, np.float32), deterministic=True)
+        return float(np.mean(np.asarray(ref).reshape(-1) == policy.predict(raw)))
+
+    return {
+        "episodes": n_episodes,
+        "states": int(obs.shape[0]),
+        "agreement": agreement(obs),
+        "perturbed_states": int(noisy.shape[0]),
+        "perturbed_agreement": agreement(noisy),
+    }
 
 
 # ------------------------------------------------------------------ training
@@ -400,10 +420,13 @@ def train_expert(
     if state is not None:
         _restore(model, state)
 
-    def save() -> None:
-        save_checkpoint(model, cfg_key, seed, ckpt)
-
+    segments: list[list[float]] = [list(seg) for seg in state["segments"]] if state else []
     t0 = time.perf_counter()
+
+    def save() -> None:
+        seg = [float(start), float(model.num_timesteps), time.perf_counter() - t0]
+        save_checkpoint(model, cfg_key, seed, ckpt, [*segments, seg])
+
     if model.num_timesteps < total:
         cb = _callback(total, every, save, progress, log)
         model.learn(
@@ -412,13 +435,17 @@ def train_expert(
             reset_num_timesteps=False,
         )
         save()
+        segments.append([float(start), float(model.num_timesteps), time.perf_counter() - t0])
     train_s = time.perf_counter() - t0
     log(f"trained {env_id} to step {model.num_timesteps} in {train_s:.0f}s; converting")
 
     policy = convert_sb3_policy(model, env_id, {"source": "ckil experts train", **cfg_key})
     check = check_conversion(model, policy, env_id)
-    log(f"conversion check: {check['agreement']:.4%} of {check['states']} states agree")
-    if check["agreement"] < 0.999:
+    log(
+        f"conversion check: {check['agreement']:.4%} of {check['states']} visited states and "
+        f"{check['perturbed_agreement']:.4%} of {check['perturbed_states']} perturbed states agree"
+    )
+    if min(check["agreement"], check["perturbed_agreement"]) < 0.999:
         raise CkilError(
             f"the converted {env_id} policy disagrees with SB3 on "
             f"{1 - check['agreement']:.2%} of states"
@@ -445,7 +472,9 @@ def train_expert(
         "normalize": bool(cfg["normalize"]),
         "training_steps": int(model.num_timesteps),
         "seed": seed,
-        "resumed_from_step": start,
+        "training_segments": [
+            {"from_step": int(a), "to_step": int(b), "wall_s": round(w, 1)} for a, b, w in segments
+        ],
         "network": {
             "hidden": list(policy.hidden),
             "activation": policy.activation,
