@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 
 import numpy as np
 import pytest
 
-import ckil.experts.collect as collect_mod
 from ckil.cli import main
 from ckil.errors import CkilError
 from ckil.experts.pools import cache_root, get_pool, load_pool, pool_path
@@ -49,6 +49,8 @@ def test_cache_is_reused(tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("the cached pool was rebuilt")
 
+    # The module (the package attribute of the same name is the function).
+    collect_mod = importlib.import_module("ckil.experts.collect")
     monkeypatch.setattr(collect_mod, "collect", boom)
     again, info2 = get_pool("acrobot", n_episodes=2, seed=1, cache_dir=tmp_path, return_info=True)
     assert info2["cached"] and info2["path"] == info["path"]

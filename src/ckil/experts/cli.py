@@ -58,7 +58,7 @@ def cmd_experts_list(args: argparse.Namespace) -> int:
         rows.append(
             (
                 env_id,
-                c["algorithm"],
+                c["algorithm"] + (f" (epsilon {c['epsilon']})" if c.get("epsilon") else ""),
                 c.get("training_steps", "-"),
                 f"{ev['mean_return']:.2f}",
                 f"{ev['std_return']:.2f}",
