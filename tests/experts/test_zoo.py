@@ -193,3 +193,14 @@ def test_experts_cli_list_and_errors(capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "stable_baselines3", None)
     assert main(["experts", "train", "cartpole", "--no-progress"]) == 2
     assert "[sb3] extra" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", ZOO_ENVS)
+def test_card_numbers_are_reproduced(env_id):
+    from ckil.experts.zoo import measure_zoo_expert
+
+    m = measure_zoo_expert(env_id, 300)
+    ev = zoo_card(env_id)["evaluation"]
+    for key in ("mean_return", "std_return", "mean_length"):
+        assert m[key] == pytest.approx(ev[key], abs=1e-6), key
