@@ -62,9 +62,10 @@ def test_cache_dir_from_environment(tmp_path, monkeypatch):
     monkeypatch.setenv("CKIL_CACHE_DIR", str(tmp_path))
     assert cache_root() == tmp_path / "pools"
     assert pool_path("CartPole-v1").parent == tmp_path / "pools"
+    assert cache_root(tmp_path / "other") == tmp_path / "other" / "pools"
     monkeypatch.delenv("CKIL_CACHE_DIR")
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert cache_root() == tmp_path / "xdg" / "ckil" / "pools"
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_root() == tmp_path / "home" / ".cache" / "ckil" / "pools"
 
 
 def test_cache_key_separates_experts_and_epsilon(tmp_path):

@@ -182,7 +182,11 @@ def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
     p.add_argument("--expert", default="zoo", help="expert name (see ckil collect --help)")
     p.add_argument("--episodes", type=int, default=1000, help="trajectories in the pool")
     p.add_argument("--seed", type=int, default=0, help="episode i resets with seed SEED+i")
-    p.add_argument("--cache-dir", default=None, help="pool folder (default: $CKIL_CACHE_DIR/pools)")
+    p.add_argument(
+        "--cache-dir",
+        default=None,
+        help="ckil cache folder; pools go to its pools/ (default: $CKIL_CACHE_DIR or ~/.cache/ckil)",
+    )
     p.add_argument("--rebuild", action="store_true", help="rebuild even if cached")
     common(p)
     p.set_defaults(func=cmd_pool)

@@ -13,9 +13,9 @@ writes it to the cache first.
   its perturbation (epsilon 0.05 on MountainCar-v0, none elsewhere); any other name that
   :func:`ckil.experts.get_expert` accepts works too, unperturbed unless ``epsilon`` is given.
   Actions are the experts' deterministic (argmax) actions.
-* Cache folder: ``$CKIL_CACHE_DIR/pools`` if ``CKIL_CACHE_DIR`` is set, else
-  ``$XDG_CACHE_HOME/ckil/pools``, else ``~/.cache/ckil/pools``; ``cache_dir`` overrides both
-  (the pools are written directly into it).
+* Cache folder: ``<ckil cache>/pools``, where the ckil cache is ``cache_dir`` if given,
+  else ``$CKIL_CACHE_DIR`` if set, else ``~/.cache/ckil`` (the same root ``ckil bench``
+  uses for its own cache).
 * Cache key: the file name holds the environment, the expert, epsilon, ``n_episodes``,
   ``seed`` and a digest of the expert: the bytes of the shipped or given model file, or the
   ckil version for built-in heuristics. A retrained shipped expert therefore never reuses
@@ -42,13 +42,14 @@ POOL_SIZE = 1000
 
 
 def cache_root(cache_dir: str | os.PathLike[str] | None = None) -> Path:
-    """The folder pools are cached in (see the module doc)."""
+    """The folder pools are cached in: ``<cache_dir or $CKIL_CACHE_DIR or ~/.cache/ckil>/pools``."""
     if cache_dir is not None:
-        return Path(cache_dir)
-    if os.environ.get("CKIL_CACHE_DIR"):
-        return Path(os.environ["CKIL_CACHE_DIR"]) / "pools"
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "ckil" / "pools"
+        root = Path(cache_dir)
+    elif os.environ.get("CKIL_CACHE_DIR"):
+        root = Path(os.environ["CKIL_CACHE_DIR"])
+    else:
+        root = Path.home() / ".cache" / "ckil"
+    return root / "pools"
 
 
 def _expert_digest(expert: str, env_id: str) -> str:
