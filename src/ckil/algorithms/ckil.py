@@ -39,9 +39,15 @@ Open choices of the paper (ckil-notes section 2), each a config option:
 ``bandwidth``
     ``paper`` (Table 1, by environment and tau; needs data from a paper environment),
     ``scott`` / ``silverman`` (rules of thumb for the states the estimator sees),
-    ``cv`` (held-out log-likelihood of T-hat over a grid), or ``auto``. ``h1``/``h2``/``h3``
-    override any rule; ``bandwidth_scale`` multiplies the rule's h1. Bandwidths are the
-    diagonal of H = h I, i.e. variances. In minibatch mode the rules use the batch size as n.
+    ``cv`` (held-out log-likelihood of T-hat over a grid), or ``auto`` (``cv`` in exact mode
+    with at least 50 tuples, else ``scott``). ``bandwidth_scale`` multiplies the rule's h1;
+    its default 0.1 is measured, not derived: the rules pick the bandwidth that is best for
+    *estimating T-hat*, and the policy learnt from the balance equation was better with a
+    ten times smaller h1 (sharper action labels) in the CKIL study
+    (docs/results/ckil_study.md: ``ckil_default`` against ``ckil_scale1``, which differ only
+    in this option). ``h1``/``h2``/``h3`` override any rule and are not scaled. Bandwidths
+    are the diagonal of H = h I, i.e. variances. In minibatch mode the rules use the batch
+    size as n.
 ``loss_weighting``
     ``sum`` (equation (6) literally: sums over j, i and the balance states), ``mean``
     (equation (8) with empirical probability measures mu and nu: the balance term averaged
@@ -101,7 +107,9 @@ class CKILConfig:
     )
     normalize_kernels: bool = option(True, "keep the Gaussian kernels' normalising constants")
     bandwidth: str = option("auto", "bandwidth rule for h1", choices=BANDWIDTH_RULES)
-    bandwidth_scale: float = option(1.0, "multiplier on the rule's h1", low=0, low_open=True)
+    bandwidth_scale: float = option(
+        0.1, "multiplier on the rule's h1 (not on an explicit h1)", low=0, low_open=True
+    )
     h1: float | None = option(None, "bandwidth (variance) of K1 on (s', a'); overrides the rule")
     h2: float | None = option(None, "bandwidth of K2 on (s, a); default h1")
     h3: float | None = option(
@@ -153,6 +161,7 @@ PAPER_PRESET: dict[str, Any] = {
     "balance_points": "observed",
     "normalize_kernels": True,
     "bandwidth": "paper",
+    "bandwidth_scale": 1.0,
     "loss_weighting": "sum",
     "batch_size": 64,
 }

@@ -70,12 +70,15 @@ def select_bandwidth_cv(
     factors: tuple[float, ...] = CV_FACTORS,
     holdout: float = 0.2,
     max_test: int = 2000,
+    max_train: int = 5000,
     seed: int = 0,
 ) -> tuple[float, dict[str, Any]]:
     """Likelihood cross-validation of T-hat: returns (h1, details with the grid and scores).
 
     Held-out tuples whose action never occurs in the training part are skipped (with an
-    indicator kernel their T-hat is undefined).
+    indicator kernel their T-hat is undefined). With more than ``max_train`` training tuples
+    the search runs on a random ``max_train`` of them and the chosen h is carried to the full
+    size with Scott's rate, ``h * (n_train / max_train)^(-2/(m+4))``.
     """
     from ckil.density.ckde import ConditionalKDE
 
@@ -86,6 +89,8 @@ def select_bandwidth_cv(
     perm = rng.permutation(n)
     n_test = max(2, min(round(holdout * n), max_test))
     test, train = perm[:n_test], perm[n_test:]
+    n_train_full = len(train)
+    train = train[:max_train]
     base = rule_of_thumb(len(train), m, "scott")
     grid = [base * f for f in factors]
     present = (
@@ -101,9 +106,12 @@ def select_bandwidth_cv(
         ll = kde.log_transition_density(states[test], actions[test], next_states[test])
         scores.append(float(np.mean(ll)) if np.all(np.isfinite(ll)) else -math.inf)
     best = int(np.argmax(scores))
-    return grid[best], {
+    rescale = (n_train_full / len(train)) ** (-2.0 / (m + 4))
+    details = {
         "grid": grid,
         "mean_loglik": scores,
         "n_train": len(train),
         "n_test": int(test.size),
+        "rescale": rescale,
     }
+    return grid[best] * rescale, details
