@@ -1,16 +1,19 @@
 """Hand-written experts for the four paper environments, vectorised over a batch.
 
-Measured returns over 300 episodes (seeds 10,000-10,299, deterministic; ``ckil info
---experts`` or ``benchmarks/expert_returns.py`` re-measures them):
+Measured over 300 episodes (reset seeds 10,000-10,299, deterministic actions;
+``ckil evaluate --expert heuristic --env ENV`` re-measures them):
 
-=================  ============================================  =========================
-environment        rule                                          mean ± std return
-=================  ============================================  =========================
-CartPole-v1        push right iff θ + 0.5·θ̇ + 0.05·ẋ > 0        see ``EXPERT_RETURNS``
-Acrobot-v1         torque +1 iff the first link's θ̇₁ < 0        see ``EXPERT_RETURNS``
-LunarLander-v3     Gymnasium's shipped heuristic (vectorised)     see ``EXPERT_RETURNS``
-MountainCar-v0     push in the direction of the velocity          see ``EXPERT_RETURNS``
-=================  ============================================  =========================
+=================  ============================================  ===================  ===========
+environment        rule                                          mean ± std return    mean length
+=================  ============================================  ===================  ===========
+CartPole-v1        push right iff θ + 0.5·θ̇ + 0.05·ẋ > 0          500.00 ± 0.00        500.0
+Acrobot-v1         torque +1 iff the first link's θ̇₁ < 0, else -1  -83.84 ± 17.52       84.8
+LunarLander-v3     Gymnasium's shipped heuristic (vectorised)     245.34 ± 86.34       250.2
+MountainCar-v0     push in the direction of the velocity          -119.36 ± 3.75       119.4
+=================  ============================================  ===================  ===========
+
+With epsilon = 0.05 (the paper's MountainCar data) the MountainCar expert scores
+-120.50 ± 9.69 (its card in ``experts/zoo``).
 """
 
 from __future__ import annotations
