@@ -29,6 +29,9 @@ def main() -> None:
     p.add_argument("--bc-steps", type=int, default=2000)
     p.add_argument("--envs", default="CartPole-v1,LunarLander-v3")
     p.add_argument("--json", default=None, help="also write the results here")
+    p.add_argument(
+        "--workers", type=int, default=2, help="worker processes for the third measurement"
+    )
     args = p.parse_args()
 
     import torch
@@ -49,11 +52,16 @@ def main() -> None:
         vec = evaluate(policy, env_id, args.episodes, n_envs=args.n_envs)
         t_vec = time.perf_counter() - t0
         t0 = time.perf_counter()
+        par = evaluate(policy, env_id, args.episodes, n_envs=args.n_envs, n_workers=args.workers)
+        t_par = time.perf_counter() - t0
+        t0 = time.perf_counter()
         seq = evaluate_sequential(policy, env_id, args.episodes)
         t_seq = time.perf_counter() - t0
         steps = int(vec.lengths.sum())
-        same = bool(np.array_equal(vec.lengths, seq.lengths)) and bool(
-            np.allclose(vec.returns, seq.returns)
+        same = (
+            bool(np.array_equal(vec.lengths, seq.lengths))
+            and bool(np.allclose(vec.returns, seq.returns))
+            and bool(np.array_equal(par.returns, vec.returns))
         )
         rows.append(
             {
@@ -66,6 +74,9 @@ def main() -> None:
                 "vectorised_s": t_vec,
                 "sequential_s": t_seq,
                 "ratio": t_seq / t_vec,
+                "workers": args.workers,
+                "workers_s": t_par,
+                "workers_ratio": t_seq / t_par,
                 "same_returns": same,
             }
         )
@@ -77,7 +88,8 @@ def main() -> None:
         print(
             f"{r['env']:<16}{r['episodes']:>9}{r['steps']:>9}{r['mean_return']:>9.1f}"
             f"{r['vectorised_steps_per_s']:>13.0f}{r['sequential_steps_per_s']:>13.0f}"
-            f"{r['ratio']:>6.2f}x  {r['same_returns']}"
+            f"{r['ratio']:>6.2f}x  {r['same_returns']}   with {r['workers']} worker processes: "
+            f"{r['workers_ratio']:.2f}x"
         )
     if args.json:
         with open(args.json, "w") as f:

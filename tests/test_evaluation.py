@@ -98,3 +98,15 @@ def test_rollout_errors():
         evaluate(pol, "Acrobot-v1", 2, n_envs=0)
     with pytest.raises(CkilError, match="unknown environment"):
         evaluate(pol, "NoSuchEnv-v0", 1)
+
+
+def test_worker_processes_change_speed_not_numbers():
+    from ckil.evaluation import rollout
+    from ckil.experts import get_expert
+
+    expert = get_expert("heuristic", "MountainCar-v0")
+    one = rollout("MountainCar-v0", expert, 6, 3, epsilon=0.3, record=True)
+    two = rollout("MountainCar-v0", expert, 6, 3, epsilon=0.3, record=True, n_workers=2, n_envs=2)
+    np.testing.assert_array_equal(one[0], two[0])
+    for a, b in zip(one[2], two[2]):
+        np.testing.assert_array_equal(a["actions"], b["actions"])

@@ -17,6 +17,7 @@ directly also skips the vector env's per-step info merging.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -109,12 +110,33 @@ def rollout(
     record: bool = False,
     progress: bool = False,
     desc: str = "rollout",
+    n_workers: int = 1,
+    episode_offset: int = 0,
 ) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]] | None]:
     """Run ``n_episodes`` episodes of ``policy``; return (returns, lengths, recorded episodes).
 
     With ``record=True`` each episode is also returned as a dict of arrays ``observations``
     (T+1, d), ``actions`` (T,), ``rewards`` (T,) and the ``terminated``/``truncated`` flags.
+    ``n_workers > 1`` splits the episodes into contiguous blocks run by that many forked
+    worker processes (each with one torch thread); episode i still uses seed ``seed + i``, so
+    the numbers do not change. ``episode_offset`` numbers this call's episodes from there
+    (used by the workers).
     """
+    if int(n_workers) > 1 and n_episodes > 1:
+        return _rollout_parallel(
+            env_id,
+            policy,
+            n_episodes,
+            seed,
+            int(n_workers),
+            n_envs=n_envs,
+            deterministic=deterministic,
+            epsilon=epsilon,
+            variant=variant,
+            record=record,
+            progress=progress,
+            desc=desc,
+        )
     import gymnasium as gym
 
     from ckil.progress import progress_bar
@@ -152,13 +174,13 @@ def rollout(
             nonlocal next_ep, obs
             e = next_ep
             next_ep += 1
-            o, _ = envs[s].reset(seed=seed + e)
+            o, _ = envs[s].reset(seed=seed + episode_offset + e)
             o = np.asarray(o, dtype=np.float64).reshape(-1)
             if obs is None:
                 obs = np.zeros((k, o.shape[0]))
             obs[s] = o
             episode_of[s] = e
-            rngs[s] = np.random.default_rng([seed, e]) if need_rng else None
+            rngs[s] = np.random.default_rng([seed, episode_offset + e]) if need_rng else None
             if record:
                 buf[s] = dict(o=[o.copy()], a=[], r=[])
 
@@ -207,6 +229,50 @@ def rollout(
     return returns, lengths, traces
 
 
+def _rollout_worker(
+    args: tuple[Any, ...],
+) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]] | None]:
+    import torch
+
+    torch.set_num_threads(1)
+    env_id, policy, count, seed, offset, kwargs = args
+    return rollout(env_id, policy, count, seed, episode_offset=offset, **kwargs)
+
+
+def _rollout_parallel(
+    env_id: str,
+    policy: Any,
+    n_episodes: int,
+    seed: int,
+    n_workers: int,
+    *,
+    progress: bool,
+    desc: str,
+    **kwargs: Any,
+) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]] | None]:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from ckil.progress import progress_bar
+
+    w = min(n_workers, n_episodes)
+    bounds = np.linspace(0, n_episodes, w + 1).astype(int)
+    tasks = [
+        (env_id, policy, int(b - a), seed, int(a), kwargs) for a, b in itertools.pairwise(bounds)
+    ]
+    bar = progress_bar(total=n_episodes, desc=desc, disable=not progress, unit="ep")
+    with ProcessPoolExecutor(w, mp_context=mp.get_context("fork")) as pool:
+        parts = []
+        for part in pool.map(_rollout_worker, tasks):
+            parts.append(part)
+            bar.update(len(part[0]))
+    bar.close()
+    traces = None
+    if kwargs.get("record"):
+        traces = [t for p in parts for t in (p[2] or [])]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), traces
+
+
 def evaluate(
     policy: Any,
     env_id: str,
@@ -217,11 +283,13 @@ def evaluate(
     deterministic: bool = True,
     variant: str = "normal",
     progress: bool = False,
+    n_workers: int = 1,
 ) -> EvalResult:
     """Mean, std and per-episode returns of ``policy`` over ``n_episodes`` seeded episodes.
 
     The default base seed 10,000 keeps evaluation episodes apart from the collection seeds
-    ckil uses by default (0, 1, ...).
+    ckil uses by default (0, 1, ...). ``n_workers`` forks that many processes, each running
+    ``n_envs`` environments on a block of the episodes (same numbers, more cores).
     """
     env_id = resolve_env_id(env_id)
     r, ln, _ = rollout(
@@ -234,6 +302,7 @@ def evaluate(
         variant=variant,
         progress=progress,
         desc=f"evaluate {env_id}",
+        n_workers=n_workers,
     )
     return EvalResult(env_id, variant, int(seed), r, ln)
 
