@@ -52,28 +52,8 @@ def part(name: str) -> dict:
     out: dict = {"n_steps": ds.n_steps}
     if name in ("stats", "big_stats"):
         learner = make_learner("ckil")
-        z = to_transitions(ds).quadruples()
-        import numpy as np
-
-        from ckil.algorithms.base import obs_stats
-
-        mean, std = obs_stats(np.concatenate([z.states, z.next_states]))
-        from ckil.data.transitions import Transitions
-
-        zz = Transitions(
-            (z.states - mean) / std,
-            z.actions,
-            (z.next_states - mean) / std,
-            z.next_actions,
-            z.has_next_action,
-            z.terminated,
-            z.episode,
-            z.timestep,
-            z.is_first,
-            z.n_actions,
-            z.env_id,
-        )
         assert isinstance(learner, CKIL)
+        zz, _, _ = learner.standardized(to_transitions(ds).quadruples())
         bw = learner._bandwidths(zz, len(zz))
         t_bw = time.perf_counter() - t0
         st = (

@@ -67,6 +67,7 @@ Before the first gradient step the range of the per-point optimum A_j / B_j is l
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -220,6 +221,26 @@ class CKIL(Learner):
     Config = CKILConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": PAPER_PRESET}
 
+    # ---------------------------------------------------------- standardise
+    def standardized(self, q: Transitions) -> tuple[Transitions, np.ndarray, np.ndarray]:
+        """The tuples in kernel coordinates (z-scored states when ``standardize``), with the
+        mean and std used."""
+        if self.config.standardize:
+            both = np.concatenate([q.states, q.next_states])
+            mean, std = obs_stats(both)
+            flat = np.flatnonzero(both.std(axis=0) <= 1e-8)
+            if flat.size:
+                logger.warning(
+                    "ckil: state dimension(s) %s have zero variance; they add nothing to kernel distances",
+                    flat.tolist(),
+                )
+        else:
+            mean, std = np.zeros(q.obs_dim), np.ones(q.obs_dim)
+        z = dataclasses.replace(
+            q, states=(q.states - mean) / std, next_states=(q.next_states - mean) / std
+        )
+        return z, mean, std
+
     # -------------------------------------------------------------- bandwidth
     def _bandwidths(self, z: Transitions, n_est: int) -> dict[str, Any]:
         """h1, h2, h3 and how h1 was chosen."""
@@ -280,29 +301,7 @@ class CKIL(Learner):
                 "ckil: the data holds no (s, a, s', a') tuple (every episode has length 1, or "
                 "subsampling kept only last steps); CKIL needs a next action for each tuple"
             )
-        if c.standardize:
-            mean, std = obs_stats(np.concatenate([q.states, q.next_states]))
-            flat = np.flatnonzero(np.concatenate([q.states, q.next_states]).std(axis=0) <= 1e-8)
-            if flat.size:
-                logger.warning(
-                    "ckil: state dimension(s) %s have zero variance; they add nothing to kernel distances",
-                    flat.tolist(),
-                )
-        else:
-            mean, std = np.zeros(q.obs_dim), np.ones(q.obs_dim)
-        z = Transitions(
-            (q.states - mean) / std,
-            q.actions,
-            (q.next_states - mean) / std,
-            q.next_actions,
-            q.has_next_action,
-            q.terminated,
-            q.episode,
-            q.timestep,
-            q.is_first,
-            q.n_actions,
-            q.env_id,
-        )
+        z, mean, std = self.standardized(q)
         policy = MLPPolicy(
             q.obs_dim,
             q.n_actions,

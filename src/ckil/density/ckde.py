@@ -218,60 +218,40 @@ class ConditionalKDE:
             )
         return lk - (mx + np.log(np.exp(lk - mx).sum(axis=1, keepdims=True)))
 
-    def _blocks(self, q: int) -> range:
-        step = max(1, self.max_block // max(self.n_, 1))
-        return range(0, q, step)
-
-    def transition_density(self, s: np.ndarray, a: np.ndarray, s_next: np.ndarray) -> np.ndarray:
-        """T-hat(s_next_q | s_q, a_q) for each query row q (dense, blocked)."""
+    def _log_density(self, s: Any, a: Any, s_next: Any, a_next: Any | None) -> np.ndarray:
+        """log T-hat (``a_next`` None) or log P-hat at each query row, dense, in row blocks."""
         self._check_fitted()
         s, s_next = np.atleast_2d(s).astype(np.float64), np.atleast_2d(s_next).astype(np.float64)
         a = np.asarray(a, np.int64).reshape(-1)
+        k = self.k3_ if a_next is None else self.k1_
         out = np.empty(s.shape[0])
         step = max(1, self.max_block // max(self.n_, 1))
         for b in range(0, s.shape[0], step):
             sl = slice(b, b + step)
-            lw = self._log_w_rows(s[sl], a[sl])
-            lk3 = self.k3_.log_const + self.k3_.log_state(_sqdist_np(s_next[sl], self.next_states_))
-            out[sl] = np.exp(_logsumexp(lw + lk3, axis=1))
+            lk = k.log_const + k.log_state(_sqdist_np(s_next[sl], self.next_states_))
+            if a_next is not None:
+                lk = lk + k.log_action(
+                    np.asarray(a_next, np.int64).reshape(-1)[sl][:, None],
+                    self.next_actions_[None, :],
+                )
+            out[sl] = _logsumexp(self._log_w_rows(s[sl], a[sl]) + lk, axis=1)
         return out
+
+    def transition_density(self, s: np.ndarray, a: np.ndarray, s_next: np.ndarray) -> np.ndarray:
+        """T-hat(s_next_q | s_q, a_q) for each query row q."""
+        return np.exp(self._log_density(s, a, s_next, None))
 
     def log_transition_density(
         self, s: np.ndarray, a: np.ndarray, s_next: np.ndarray
     ) -> np.ndarray:
         """log T-hat, computed in log space (finite even where T-hat underflows)."""
-        self._check_fitted()
-        s, s_next = np.atleast_2d(s).astype(np.float64), np.atleast_2d(s_next).astype(np.float64)
-        a = np.asarray(a, np.int64).reshape(-1)
-        out = np.empty(s.shape[0])
-        step = max(1, self.max_block // max(self.n_, 1))
-        for b in range(0, s.shape[0], step):
-            sl = slice(b, b + step)
-            lw = self._log_w_rows(s[sl], a[sl])
-            lk3 = self.k3_.log_const + self.k3_.log_state(_sqdist_np(s_next[sl], self.next_states_))
-            out[sl] = _logsumexp(lw + lk3, axis=1)
-        return out
+        return self._log_density(s, a, s_next, None)
 
     def joint_density(
         self, s: np.ndarray, a: np.ndarray, s_next: np.ndarray, a_next: np.ndarray
     ) -> np.ndarray:
-        """P-hat(s_next_q, a_next_q | s_q, a_q) for each query row q (dense, blocked)."""
-        self._check_fitted()
-        s, s_next = np.atleast_2d(s).astype(np.float64), np.atleast_2d(s_next).astype(np.float64)
-        a = np.asarray(a, np.int64).reshape(-1)
-        a_next = np.asarray(a_next, np.int64).reshape(-1)
-        out = np.empty(s.shape[0])
-        step = max(1, self.max_block // max(self.n_, 1))
-        for b in range(0, s.shape[0], step):
-            sl = slice(b, b + step)
-            lw = self._log_w_rows(s[sl], a[sl])
-            lk1 = (
-                self.k1_.log_const
-                + self.k1_.log_state(_sqdist_np(s_next[sl], self.next_states_))
-                + self.k1_.log_action(a_next[sl][:, None], self.next_actions_[None, :])
-            )
-            out[sl] = np.exp(_logsumexp(lw + lk1, axis=1))
-        return out
+        """P-hat(s_next_q, a_next_q | s_q, a_q) for each query row q."""
+        return np.exp(self._log_density(s, a, s_next, a_next))
 
     # ----------------------------------------------------------- statistics
     def choose_backend(self) -> str:
