@@ -157,3 +157,20 @@ def test_bad_inputs():
         ConditionalKDE(0.1).balance_statistics()
     with pytest.raises(CkilError, match="not finite"):
         ConditionalKDE(1e-300, backend="dense").fit(s, a, s2, a2).balance_statistics()
+
+
+def test_neighbour_cap_is_reported_and_harmless_when_loose():
+    rng = np.random.default_rng(2)
+    n = 400
+    s = rng.uniform(-2, 2, size=(n, 2))
+    s2 = s + 0.05 * rng.normal(size=(n, 2))
+    a, a2 = rng.integers(2, size=n), rng.integers(2, size=n)
+    full = ConditionalKDE(0.01, backend="neighbors", tol=1e-8).fit(s, a, s2, a2, 2)
+    ref = full.balance_statistics("all_actions")
+    loose = ConditionalKDE(0.01, backend="neighbors", tol=1e-8, max_neighbors=n - 1).fit(s, a, s2, a2, 2)
+    np.testing.assert_allclose(loose.balance_statistics("all_actions").B, ref.B, rtol=1e-12)
+    tight = ConditionalKDE(0.01, backend="neighbors", tol=1e-8, max_neighbors=3).fit(s, a, s2, a2, 2)
+    st = tight.balance_statistics("all_actions")
+    assert tight.truncation_["rows_capped"] > 0.5
+    assert 1e-8 < tight.truncation_["max_dropped_relative"] <= 1.0
+    assert np.all(np.isfinite(st.A)) and np.all(st.B > 0)

@@ -36,6 +36,11 @@ Open choices of the paper (ckil-notes section 2), each a config option:
     every action).
 ``normalize_kernels``
     keep or drop the Gaussian normalising constants.
+``backend`` / ``tol`` / ``max_neighbors``
+    how the kernel sums are computed (:mod:`ckil.density.ckde`): dense and exact, or
+    truncated on a k-d tree at relative kernel value ``tol`` and at most ``max_neighbors``
+    nearest neighbours per point (default 128, which bounds time and memory on large, dense
+    data; ``log.info["truncation"]`` reports whether and how much the cap cut).
 ``bandwidth``
     ``paper`` (Table 1, by environment and tau; needs data from a paper environment),
     ``scott`` / ``silverman`` (rules of thumb for the states the estimator sees),
@@ -132,6 +137,11 @@ class CKILConfig:
     backend: str = option("auto", "kernel-sum backend", choices=("auto", "dense", "neighbors"))
     tol: float = option(
         1e-12, "truncation tolerance of the neighbors backend", low=0, high=1, low_open=True
+    )
+    max_neighbors: int = option(
+        128,
+        "neighbors backend: at most this many nearest neighbours per point (0 = all within tol)",
+        low=0,
     )
     device: str = option("cpu", "torch device of the dense backend (cpu, cuda, auto)")
     log_every: int = option(100, "log the loss every this many updates", low=1)
@@ -286,6 +296,7 @@ class CKIL(Learner):
             backend=c.backend,
             tol=c.tol,
             device=c.device,
+            max_neighbors=c.max_neighbors or None,
         )
 
     # ------------------------------------------------------------------- fit
@@ -325,7 +336,13 @@ class CKIL(Learner):
             kde = self._kde(bw).fit(z.states, z.actions, z.next_states, z.next_actions, z.n_actions)
             stats = kde.balance_statistics(c.balance_points)
             log.info.update(
-                {"backend": stats.backend, "nnz": stats.nnz, "h2": kde.h2_, "h3": kde.h3_}
+                {
+                    "backend": stats.backend,
+                    "nnz": stats.nnz,
+                    "h2": kde.h2_,
+                    "h3": kde.h3_,
+                    "truncation": kde.truncation_,
+                }
             )
             self._report_pi_star(stats, log)
             full, full_states = _to_torch(stats)

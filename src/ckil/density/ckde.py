@@ -124,6 +124,10 @@ class ConditionalKDE:
         tol: truncation tolerance of the neighbors backend (relative to the kernel peak).
         device: torch device of the dense backend (``cpu``, ``cuda``, ``auto``).
         max_block: largest number of entries of any block matrix of the dense backend.
+        max_neighbors: neighbors backend only: keep at most this many nearest neighbours per
+            point (inside the tol radius). ``None`` keeps all. When the cap binds, ``truncation_``
+            records the fraction of rows it cut and an upper bound on any dropped kernel value
+            relative to the peak.
 
     ``fit`` stores the data; learned attributes end in ``_``.
     """
@@ -141,6 +145,7 @@ class ConditionalKDE:
         tol: float = 1e-12,
         device: str = "cpu",
         max_block: int = 1 << 22,
+        max_neighbors: int | None = None,
     ) -> None:
         self.h1 = h1
         self.h2 = h2
@@ -152,6 +157,8 @@ class ConditionalKDE:
         self.tol = tol
         self.device = device
         self.max_block = max_block
+        self.max_neighbors = max_neighbors
+        self.truncation_: dict[str, Any] = {}
 
     # ------------------------------------------------------------------- fit
     def fit(
@@ -389,26 +396,44 @@ class ConditionalKDE:
             n * n * (c if all_actions else 1),
         )
 
-    def _pairs(
-        self, x: np.ndarray, y: np.ndarray, radius: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(row, col, squared distance) of all pairs within ``radius`` (zeros included)."""
+    def _pairs(self, x: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(row, col, squared distance) of the pairs of rows of ``x`` within ``radius`` (the
+        point itself included); with ``max_neighbors``, only each row's nearest that many."""
         from scipy.spatial import cKDTree
 
-        tx, ty = cKDTree(x), cKDTree(y)
-        res = tx.sparse_distance_matrix(ty, radius, output_type="ndarray")
-        return (
-            res["i"].astype(np.int64),
-            res["j"].astype(np.int64),
-            res["v"].astype(np.float64) ** 2,
-        )
+        tree = cKDTree(x)
+        if self.max_neighbors is None or self.max_neighbors >= self.n_:
+            res = tree.sparse_distance_matrix(tree, radius, output_type="ndarray")
+            return (
+                res["i"].astype(np.int64),
+                res["j"].astype(np.int64),
+                res["v"].astype(np.float64) ** 2,
+            )
+        k = int(self.max_neighbors)
+        dist, idx = tree.query(x, k=k, distance_upper_bound=radius)
+        ok = np.isfinite(dist)
+        rows = np.broadcast_to(np.arange(x.shape[0])[:, None], dist.shape)
+        capped = ok[:, -1]  # the k-th neighbour is inside the radius: the cap, not tol, truncated
+        if capped.any():
+            self.truncation_["rows_capped"] = max(
+                self.truncation_.get("rows_capped", 0.0), float(capped.mean())
+            )
+            # A dropped value is below the k-th neighbour's, exp(-d_k^2 / 2h) = tol^(d_k^2 / r^2).
+            worst = float(self.tol ** (dist[capped, -1].min() ** 2 / radius**2))
+            self.truncation_["max_dropped_relative"] = max(
+                self.truncation_.get("max_dropped_relative", 0.0), worst
+            )
+        return rows[ok].astype(np.int64), idx[ok].astype(np.int64), dist[ok].astype(np.float64) ** 2
 
     def _stats_neighbors(self, balance_points: str) -> BalanceStatistics:
+        """Sparse kernel sums, with the same action-partition algebra as the dense backend,
+        in blocks of balance rows so that memory stays bounded."""
         from scipy import sparse
 
         n, c = self.n_, self.n_actions_
+        self.truncation_ = {"tol": self.tol, "max_neighbors": self.max_neighbors}
         # W: conditioning (s_i, a_i) against data (s_l, a_l), truncated in the state factor.
-        r, col, d2 = self._pairs(self.states_, self.states_, self.k2_.truncation_radius(self.tol))
+        r, col, d2 = self._pairs(self.states_, self.k2_.truncation_radius(self.tol))
         lk = self.k2_.log_state(d2) + self.k2_.log_action(self.actions_[r], self.actions_[col])
         keep = np.isfinite(lk)
         r, col, lk = r[keep], col[keep], lk[keep]
@@ -416,41 +441,45 @@ class ConditionalKDE:
         np.maximum.at(row_max, r, lk)
         wv = np.exp(lk - row_max[r])
         row_sum = np.bincount(r, weights=wv, minlength=n)
-        W = sparse.csr_matrix((wv / row_sum[r], (r, col)), shape=(n, n))
-        WT = W.T.tocsr()
-        # K3 and K1 between balance states s'_j and data s'_l.
-        r3, c3, d3 = self._pairs(
-            self.next_states_, self.next_states_, self.k3_.truncation_radius(self.tol)
-        )
-        K3 = sparse.csr_matrix(
-            (np.exp(self.k3_.log_const + self.k3_.log_state(d3)), (r3, c3)), shape=(n, n)
-        )
-        T = (K3 @ WT).tocsr()
-        B = np.asarray(T.multiply(T).sum(axis=1)).reshape(-1)
-        r1, c1, d1 = self._pairs(
-            self.next_states_, self.next_states_, self.k1_.truncation_radius(self.tol)
-        )
-        base = self.k1_.log_const + self.k1_.log_state(d1)
-        nnz = W.nnz + K3.nnz + T.nnz
-        if balance_points == "observed":
-            targets = [self.next_actions_[r1]]
-        else:
-            targets = [np.full(r1.shape, a) for a in range(c)]
-        As, Cs = [], []
-        for tgt in targets:
-            v = np.exp(base + self.k1_.log_action(tgt, self.next_actions_[c1]))
-            K1 = sparse.csr_matrix((v, (r1, c1)), shape=(n, n))
-            P = (K1 @ WT).tocsr()
-            As.append(np.asarray(P.multiply(T).sum(axis=1)).reshape(-1))
-            Cs.append(np.asarray(P.multiply(P).sum(axis=1)).reshape(-1))
-            nnz += K1.nnz + P.nnz
+        WT = sparse.csr_matrix((wv / row_sum[r], (col, r)), shape=(n, n))  # W^T: data l x cond i
+        # State factors between balance states s'_j and data s'_l (one pair set per bandwidth).
+        with np.errstate(over="ignore"):
+            c1, c3 = float(np.exp(self.k1_.log_const)), float(np.exp(self.k3_.log_const))
+        r1, c1i, d1 = self._pairs(self.next_states_, self.k1_.truncation_radius(self.tol))
+        S1 = sparse.csr_matrix((np.exp(self.k1_.log_state(d1)), (r1, c1i)), shape=(n, n))
+        same = self.k1_.h == self.k3_.h
+        K3 = None
+        if not same:
+            r3, c3i, d3 = self._pairs(self.next_states_, self.k3_.truncation_radius(self.tol))
+            K3 = sparse.csr_matrix((np.exp(self.k3_.log_state(d3)), (r3, c3i)), shape=(n, n))
+        F = np.exp(self.k1_.log_action_table())  # F[a, b]
+        masks = [sparse.diags((self.next_actions_ == b).astype(np.float64)) for b in range(c)]
+        S1_parts = [(S1 @ m).tocsr() for m in masks]  # columns l with a'_l = b
+        A = np.zeros((n, c))
+        C = np.zeros((n, c))
+        B = np.zeros(n)
+        nnz = WT.nnz + S1.nnz + (K3.nnz if K3 is not None else 0)
+        block = 256
+        for j0 in range(0, n, block):
+            rows = slice(j0, min(j0 + block, n))
+            Q = [(part[rows] @ WT).tocsr() for part in S1_parts]
+            T = (sum(Q[1:], Q[0]) * c3) if same else (K3[rows] @ WT).tocsr() * c3  # type: ignore[index]
+            B[rows] = np.asarray(T.multiply(T).sum(axis=1)).reshape(-1)
+            for a in range(c):
+                P = sum(
+                    (Q[b] * (c1 * F[a, b]) for b in range(c) if F[a, b] > 0),
+                    sparse.csr_matrix(T.shape),
+                )
+                A[rows, a] = np.asarray(P.multiply(T).sum(axis=1)).reshape(-1)
+                C[rows, a] = np.asarray(P.multiply(P).sum(axis=1)).reshape(-1)
+            nnz += T.nnz
         idx, acts = self._balance_layout(balance_points)
         if balance_points == "observed":
-            A, C = As[0], Cs[0]
+            A_j, C_j = A[np.arange(n), acts], C[np.arange(n), acts]
         else:
-            A, C = np.stack(As, axis=1).reshape(-1), np.stack(Cs, axis=1).reshape(-1)
+            A_j, C_j = A.reshape(-1), C.reshape(-1)
         return BalanceStatistics(
-            self.next_states_, idx, acts, A, B[idx], C, n, "neighbors", int(nnz)
+            self.next_states_, idx, acts, A_j, B[idx], C_j, n, "neighbors", int(nnz)
         )
 
 
