@@ -32,7 +32,8 @@ VARIANTS: dict[str, tuple[str, str | None, dict[str, Any]]] = {
     "bc": ("bc", "paper", {}),
     "ckil_paper": ("ckil", "paper", {}),
     "ckil_default": ("ckil", None, {}),
-    "ckil_cv_x0.1": ("ckil", None, {"bandwidth_scale": 0.1}),
+    # The default before the study: the bandwidth rule's h1 unscaled.
+    "ckil_scale1": ("ckil", None, {"bandwidth_scale": 1.0}),
 }
 ENVS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
 
@@ -111,6 +112,10 @@ def key(row: dict[str, Any]) -> tuple[Any, ...]:
 
 
 def load_rows(path: Path) -> list[dict[str, Any]]:
+    """Rows of a results file. (Rows written before the default's ``bandwidth_scale`` became
+    0.1 were relabelled once by the configuration they ran: ``ckil_default`` at scale 1.0 is
+    ``ckil_scale1``, the old ``ckil_cv_x0.1`` at scale 0.1 is today's ``ckil_default``; each
+    row's ``config`` records what actually ran.)"""
     rows = []
     if path.exists():
         for line in path.read_text().splitlines():
