@@ -25,11 +25,11 @@ _EXTRA_COMMANDS: list[str] = ["ckil.bench.cli", "ckil.experts.cli"]
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Show defaults, except for algorithm options, whose help already names the
-    algorithm's default (their parser default is None, meaning "not given")."""
+    """Show defaults, except for algorithm options (their help names the algorithm's default;
+    the parser default None means "not given") and for None / off defaults, which say nothing."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.dest.startswith("algo_"):
+        if action.dest.startswith("algo_") or action.default is None or action.default is False:
             return action.help
         return super()._get_help_string(action)
 
