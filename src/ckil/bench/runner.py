@@ -79,7 +79,20 @@ def worker_threads(workers: int) -> int:
     return n
 
 
+def _exit_with_parent(parent: int) -> None:
+    """A worker whose driver died (killed, crashed) stops instead of running on as an orphan;
+    only the driver writes results, so nothing finished is lost."""
+    import time
+
+    while os.getppid() == parent:
+        time.sleep(2.0)
+    os._exit(1)
+
+
 def _init_worker(threads: int) -> None:
+    import threading
+
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
     os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ["MKL_NUM_THREADS"] = str(threads)
     os.environ.setdefault("CKIL_NO_PROGRESS", "1")
