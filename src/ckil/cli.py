@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import importlib
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -272,6 +273,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         args.episodes,
         args.seed,
         n_envs=args.n_envs,
+        n_workers=args.workers,
         deterministic=not args.sample,
         variant=args.variant,
         progress=not args.no_progress,
@@ -429,7 +431,15 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     e.add_argument(
         "--sample", action="store_true", help="sample actions instead of taking the argmax"
     )
-    e.add_argument("--n-envs", type=int, default=16, help="parallel environments")
+    e.add_argument(
+        "--n-envs", type=int, default=16, help="parallel environments per worker process"
+    )
+    e.add_argument(
+        "--workers",
+        type=int,
+        default=min(4, os.cpu_count() or 1),
+        help="worker processes (episodes split between them; numbers do not change)",
+    )
     common(e)
     e.set_defaults(func=cmd_evaluate)
 

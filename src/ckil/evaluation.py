@@ -229,14 +229,18 @@ def rollout(
     return returns, lengths, traces
 
 
+# The policy reaches forked workers by inheritance, not pickling, so any policy works.
+_FORK_POLICY: Any = None
+
+
 def _rollout_worker(
     args: tuple[Any, ...],
 ) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]] | None]:
     import torch
 
     torch.set_num_threads(1)
-    env_id, policy, count, seed, offset, kwargs = args
-    return rollout(env_id, policy, count, seed, episode_offset=offset, **kwargs)
+    env_id, count, seed, offset, kwargs = args
+    return rollout(env_id, _FORK_POLICY, count, seed, episode_offset=offset, **kwargs)
 
 
 def _rollout_parallel(
@@ -257,9 +261,9 @@ def _rollout_parallel(
 
     w = min(n_workers, n_episodes)
     bounds = np.linspace(0, n_episodes, w + 1).astype(int)
-    tasks = [
-        (env_id, policy, int(b - a), seed, int(a), kwargs) for a, b in itertools.pairwise(bounds)
-    ]
+    tasks = [(env_id, int(b - a), seed, int(a), kwargs) for a, b in itertools.pairwise(bounds)]
+    global _FORK_POLICY
+    _FORK_POLICY = policy
     bar = progress_bar(total=n_episodes, desc=desc, disable=not progress, unit="ep")
     with ProcessPoolExecutor(w, mp_context=mp.get_context("fork")) as pool:
         parts = []

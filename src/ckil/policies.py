@@ -165,7 +165,6 @@ class MLPPolicy(_PolicyBase):
         obs_clip: float | None = None,
     ) -> None:
         import torch
-        from torch import nn
 
         if activation not in _ACTIVATIONS:
             raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {activation!r}")
@@ -188,7 +187,6 @@ class MLPPolicy(_PolicyBase):
         std = np.ones(self.obs_dim) if obs_std is None else np.asarray(obs_std, np.float64)
         self.obs_mean = torch.as_tensor(mean, dtype=torch.float32)
         self.obs_std = torch.as_tensor(std, dtype=torch.float32)
-        self._nn = nn
 
     # -------------------------------------------------------------- torch side
     def normalize(self, x: Any) -> Any:

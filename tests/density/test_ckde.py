@@ -167,9 +167,13 @@ def test_neighbour_cap_is_reported_and_harmless_when_loose():
     a, a2 = rng.integers(2, size=n), rng.integers(2, size=n)
     full = ConditionalKDE(0.01, backend="neighbors", tol=1e-8).fit(s, a, s2, a2, 2)
     ref = full.balance_statistics("all_actions")
-    loose = ConditionalKDE(0.01, backend="neighbors", tol=1e-8, max_neighbors=n - 1).fit(s, a, s2, a2, 2)
+    loose = ConditionalKDE(0.01, backend="neighbors", tol=1e-8, max_neighbors=n - 1).fit(
+        s, a, s2, a2, 2
+    )
     np.testing.assert_allclose(loose.balance_statistics("all_actions").B, ref.B, rtol=1e-12)
-    tight = ConditionalKDE(0.01, backend="neighbors", tol=1e-8, max_neighbors=3).fit(s, a, s2, a2, 2)
+    tight = ConditionalKDE(0.01, backend="neighbors", tol=1e-8, max_neighbors=3).fit(
+        s, a, s2, a2, 2
+    )
     st = tight.balance_statistics("all_actions")
     assert tight.truncation_["rows_capped"] > 0.5
     assert 1e-8 < tight.truncation_["max_dropped_relative"] <= 1.0
