@@ -264,6 +264,15 @@ def obs_stats(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, np.where(std > 1e-8, std, 1.0)
 
 
+def mlp_policy_for(data: Transitions, cfg: Any, **kwargs: Any) -> Any:
+    """The MLP policy a config describes (``hidden``, ``activation``, ``normalize_obs``) for
+    ``data``'s spaces, standardising inputs with the data's states when asked."""
+    from ckil.policies import MLPPolicy
+
+    mean, std = obs_stats(data.states) if cfg.normalize_obs else (None, None)
+    return MLPPolicy(data.obs_dim, data.n_actions, cfg.hidden, cfg.activation, mean, std, **kwargs)
+
+
 def batch_indices(rng: np.random.Generator, n: int, batch_size: int) -> np.ndarray:
     """``min(batch_size, n)`` indices drawn uniformly with replacement."""
     return rng.integers(0, n, size=min(int(batch_size), n))

@@ -16,9 +16,15 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ckil.algorithms.base import Learner, TrainingLog, batch_indices, obs_stats, option, train_loop
+from ckil.algorithms.base import (
+    Learner,
+    TrainingLog,
+    batch_indices,
+    mlp_policy_for,
+    option,
+    train_loop,
+)
 from ckil.data.transitions import Transitions
-from ckil.policies import MLPPolicy
 
 
 @dataclass(frozen=True)
@@ -45,8 +51,7 @@ class BC(Learner):
         import torch.nn.functional as F
 
         c: BCConfig = self.config
-        mean, std = obs_stats(data.states) if c.normalize_obs else (None, None)
-        policy = MLPPolicy(data.obs_dim, data.n_actions, c.hidden, c.activation, mean, std)
+        policy = mlp_policy_for(data, c)
         opt = torch.optim.Adam(policy.net.parameters(), lr=c.lr)
         s = torch.as_tensor(data.states, dtype=torch.float32)
         a = torch.as_tensor(data.actions, dtype=torch.long)

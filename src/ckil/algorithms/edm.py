@@ -65,12 +65,11 @@ from ckil.algorithms.base import (
     TrainingLog,
     batch_indices,
     check_bounded,
-    obs_stats,
+    mlp_policy_for,
     option,
     train_loop,
 )
 from ckil.data.transitions import Transitions
-from ckil.policies import MLPPolicy
 
 # SGLD samples further than this from the origin (network-input coordinates) mean the chains
 # have run away; training stops with a DivergenceError naming them.
@@ -153,8 +152,7 @@ class EDM(Learner):
         import torch
 
         c: EDMConfig = self.config
-        mean, std = obs_stats(data.states) if c.normalize_obs else (None, None)
-        policy = MLPPolicy(data.obs_dim, data.n_actions, c.hidden, c.activation, mean, std)
+        policy = mlp_policy_for(data, c)
         net = policy.net
         opt = torch.optim.Adam(net.parameters(), lr=c.lr)
         # Network-input coordinates throughout: SGLD samples and the buffer live there.

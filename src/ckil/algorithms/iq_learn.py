@@ -70,12 +70,11 @@ from ckil.algorithms.base import (
     TrainingLog,
     batch_indices,
     check_bounded,
-    obs_stats,
+    mlp_policy_for,
     option,
     train_loop,
 )
 from ckil.data.transitions import Transitions
-from ckil.policies import MLPPolicy
 
 
 @dataclass(frozen=True)
@@ -160,10 +159,7 @@ class IQLearn(Learner):
         import torch
 
         c: IQLearnConfig = self.config
-        mean, std = obs_stats(data.states) if c.normalize_obs else (None, None)
-        policy = MLPPolicy(
-            data.obs_dim, data.n_actions, c.hidden, c.activation, mean, std, temperature=c.alpha
-        )
+        policy = mlp_policy_for(data, c, temperature=c.alpha)
         opt = torch.optim.Adam(policy.net.parameters(), lr=c.lr)
         s = torch.as_tensor(data.states, dtype=torch.float32)
         s2 = torch.as_tensor(data.next_states, dtype=torch.float32)
