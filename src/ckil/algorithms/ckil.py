@@ -61,8 +61,10 @@ Open choices of the paper (ckil-notes section 2), each a config option:
     dominate).
 
 Defaults of the paper (Appendix F): policy MLP 64-32 ReLU + softmax, Adam lr 0.01,
-lam = 0.001. Unstated in the paper and chosen here: 2,000 updates; minibatch size 64 (the
-baselines' batch size) in minibatch mode; exact mode uses all balance points in every step.
+lam = 0.001. Unstated in the paper and chosen here: 2,000 updates; ``batch_size`` 64 (the
+baselines' batch size): in minibatch mode the tuples of each CKDE batch, in exact mode the
+balance points drawn (without replacement) for each update, their statistics having been
+computed over the whole dataset (``batch_size = 0`` uses every balance point in every update).
 Readout: argmax of the policy (deterministic evaluation).
 
 Before the first gradient step the range of the per-point optimum A_j / B_j is logged
