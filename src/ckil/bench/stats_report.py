@@ -1,0 +1,915 @@
+"""The statistics section of a benchmark report, and the "explain the paper" table.
+
+``stats_section(rows, out_dir, rng)`` turns result rows into normalised scores
+(:mod:`ckil.bench.stats` defines the estimators), draws three figures per group of runs
+(aggregate IQM and mean against τ, performance profiles, probability of improvement) with
+the paper's values beside ours, and returns the markdown that shows them, with tables of
+every estimate and its 95% CI and of the paired differences against BC per cell.
+
+``explain_section(rows)`` finds, for each method's curve in the paper's Figure 1, which of
+our configurations comes closest (max |difference| of mean return over the τ both have).
+
+Choices where the spec is silent
+--------------------------------
+* A *group* is one (results file, experiment, variant, data) combination; its
+  environments are the tasks. The paper's values are drawn only for normal-variant groups
+  on the paper's Figure 1 environments.
+* The paper reports one mean per (environment, τ, method). Its normalised value uses its
+  own expert and random levels (``paper.LEVELS``); its "aggregate" is the mean over
+  environments of those means (what IQM and mean both reduce to with one value per task);
+  its "profile" is the fraction of environments whose mean exceeds the threshold; its
+  "probability of improvement" is the fraction of environments where CKIL's mean is above
+  the baseline's (ties one half). They are drawn as hollow markers / dashed lines.
+* A cell (environment, τ, method) with fewer than ``PROTOCOL_REPEATS`` finished repeats or
+  fewer than ``PROTOCOL_EPISODES`` evaluation episodes is marked incomplete, never hidden.
+  Failed runs carry no score; they are counted and make their cell incomplete.
+* Paired differences are in return units (the environment's own scale), pairs matched on
+  the drawn data (data seed and drawn pool episodes); a run without a partner is counted
+  but not used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ckil.bench import paper
+from ckil.bench import stats as st
+from ckil.bench.store import read_rows
+from ckil.errors import FormatError
+
+__all__ = [
+    "PROTOCOL_EPISODES",
+    "PROTOCOL_REPEATS",
+    "ExplainRow",
+    "RunScore",
+    "explain_paper",
+    "explain_section",
+    "load_result_rows",
+    "run_scores",
+    "stats_section",
+]
+
+PROTOCOL_REPEATS = 10
+PROTOCOL_EPISODES = 300
+
+
+@dataclass(frozen=True)
+class RunScore:
+    """One finished (or failed) run, reduced to what the statistics need."""
+
+    source: str
+    experiment: str
+    env_id: str
+    variant: str
+    tau: int
+    label: str
+    algorithm: str
+    repeat: int
+    data: str  # "full" or "every 20th transition"
+    expert: str  # the pool's expert ("zoo", "heuristic", ...)
+    config: str  # a readable description of the configuration
+    draw: tuple[Any, ...]  # identifies the drawn training data (pairs runs of one draw)
+    ret: float  # mean evaluation return (NaN for a failed run)
+    score: float | None  # normalised score, None without reference levels or if failed
+    n_episodes: int
+    ok: bool
+
+
+# ------------------------------------------------------------------------ reading rows
+def load_result_rows(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of a results file: a ``ckil bench`` store (read by the store), or a JSONL file
+    of the older ``benchmarks/ckil_study.py`` format, converted to run rows."""
+    try:
+        return read_rows(path)
+    except FormatError as e:
+        if "not a ckil results row" not in str(e):
+            raise
+    return _study_rows(Path(path))
+
+
+def _study_rows(path: Path) -> list[dict[str, Any]]:
+    """The CKIL study's rows (``env``, ``tau``, ``stride``, ``seed``, ``variant``, ...) as
+    run rows. The study drew one training set per (env, τ, stride, seed) and trained every
+    variant on it, so (seed, drawn episodes) pairs its runs."""
+    need = ("env", "tau", "stride", "seed", "variant", "expert", "episodes", "config", "mean")
+    out: list[dict[str, Any]] = []
+    for n, text in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not text.strip():
+            continue
+        try:
+            r = json.loads(text)
+        except json.JSONDecodeError:
+            raise FormatError(f"{path}: line {n} is not a JSON object") from None
+        if not isinstance(r, dict) or any(k not in r for k in need):
+            raise FormatError(f"{path}: line {n} is neither a ckil results row nor a study row")
+        algo = "bc" if r["variant"].startswith("bc") else r["variant"].split("_")[0]
+        out.append(
+            {
+                "type": "run",
+                "status": "ok",
+                "experiment": "ckil_study",
+                "config_name": path.stem,
+                "env_id": r["env"],
+                "variant": "normal",
+                "tau": int(r["tau"]),
+                "repeat": int(r["seed"]),
+                "label": r["variant"],
+                "algorithm": algo,
+                "pool": {"expert": r["expert"]},
+                "subsample": {"stride": int(r["stride"]), "offset": 0},
+                "seeds": {"data": ["study", r["seed"]]},
+                "episodes": r["episodes"],
+                "algo_config": r["config"],
+                "eval": {"mean": float(r["mean"]), "n_episodes": int(r["eval_episodes"])},
+            }
+        )
+    return out
+
+
+def _ordinal(k: int) -> str:
+    suffix = "th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")
+    return f"{k}{suffix}"
+
+
+def _data(row: dict[str, Any]) -> str:
+    sub = row.get("subsample") or {"stride": 1, "offset": 0}
+    if int(sub["stride"]) == 1:
+        return "full"
+    off = sub.get("offset", 0)
+    return f"every {_ordinal(int(sub['stride']))} transition" + (
+        f" (offset {off})" if off not in (0, None) else ""
+    )
+
+
+def _default_steps(algorithm: str) -> int | None:
+    try:
+        from ckil.algorithms import get_learner_class
+
+        steps = getattr(get_learner_class(algorithm).Config(), "steps", None)
+    except Exception:  # an algorithm this ckil does not know: no default to compare with
+        return None
+    return int(steps) if isinstance(steps, int) else None
+
+
+def _config(row: dict[str, Any], source: str) -> str:
+    cfg = row.get("algo_config") or {}
+    parts = [f"`{row['label']}`", _data(row)]
+    norm = cfg.get("normalize_obs", cfg.get("standardize"))
+    if norm is not None:
+        parts.append("normalised inputs" if norm else "raw inputs")
+    steps = cfg.get("steps")
+    if isinstance(steps, int):
+        ref = _default_steps(row["algorithm"])
+        if ref is not None and steps < ref:
+            parts.append(f"reduced budget ({steps} of {ref} updates)")
+        else:
+            parts.append(f"{steps} updates")
+    expert = (row.get("pool") or {}).get("expert")
+    if expert:
+        parts.append(f"{expert} expert")
+    return " · ".join(parts) + f" [{source}]"
+
+
+def reference_levels(
+    rows: Iterable[dict[str, Any]],
+) -> dict[tuple[str, str, str], tuple[float, float]]:
+    """(env_id, variant, pool) -> (expert mean, random mean) of the last reference row."""
+    out: dict[tuple[str, str, str], tuple[float, float]] = {}
+    for r in rows:
+        if r.get("type") == "reference":
+            key = (r["env_id"], r["variant"], json.dumps(r["pool"], sort_keys=True))
+            out[key] = (float(r["expert"]["mean"]), float(r["random"]["mean"]))
+    return out
+
+
+def run_scores(rows: Sequence[dict[str, Any]], source: str = "results") -> list[RunScore]:
+    """Every run row as a :class:`RunScore`, normalised with its reference row's levels.
+
+    ``rows`` must hold each run key at most once (a report passes its latest rows)."""
+    levels = reference_levels(rows)
+    seen: set[tuple[Any, ...]] = set()
+    out = []
+    for r in rows:
+        if r.get("type") != "run":
+            continue
+        key = (
+            r["experiment"],
+            r["env_id"],
+            r["variant"],
+            r["tau"],
+            r["label"],
+            r["repeat"],
+            json.dumps(r.get("subsample"), sort_keys=True),
+        )
+        if key in seen:
+            raise ValueError(f"{source}: run {key} appears twice; pass the latest row of each run")
+        seen.add(key)
+        ok = r.get("status", "ok") == "ok"
+        ret = float(r["eval"]["mean"]) if ok else math.nan
+        lv = levels.get((r["env_id"], r["variant"], json.dumps(r.get("pool"), sort_keys=True)))
+        score = None
+        if ok and lv is not None and lv[0] != lv[1]:
+            score = (ret - lv[1]) / (lv[0] - lv[1])
+        seeds = r.get("seeds") or {}
+        draw = (json.dumps(seeds.get("data")), tuple(r.get("episodes") or ()))
+        out.append(
+            RunScore(
+                source=source,
+                experiment=r["experiment"],
+                env_id=r["env_id"],
+                variant=r["variant"],
+                tau=int(r["tau"]),
+                label=r["label"],
+                algorithm=r["algorithm"],
+                repeat=int(r["repeat"]),
+                data=_data(r),
+                expert=str((r.get("pool") or {}).get("expert", "")),
+                config=_config(r, source),
+                draw=draw,
+                ret=ret,
+                score=score,
+                n_episodes=int(r["eval"]["n_episodes"]) if ok else 0,
+                ok=ok,
+            )
+        )
+    return out
+
+
+# ----------------------------------------------------------------------- helpers
+def _is_ckil(algorithm: str) -> bool:
+    return algorithm.startswith("ckil")
+
+
+def _paper_norm(env: str, col: str, tau: int) -> float | None:
+    v = paper.FIGURE1.get(env, {}).get(col, {}).get(tau)
+    if v is None:
+        return None
+    expert, random = paper.LEVELS[env]
+    return (v - random) / (expert - random)
+
+
+def _status(n: int, eps: int, failed: int = 0) -> str:
+    bits = []
+    if n < PROTOCOL_REPEATS:
+        bits.append(f"{n}/{PROTOCOL_REPEATS} repeats")
+    if eps < PROTOCOL_EPISODES:
+        bits.append(f"{eps}/{PROTOCOL_EPISODES} episodes")
+    if failed:
+        bits.append(f"{failed} failed")
+    return "complete" if not bits else "**incomplete** (" + ", ".join(bits) + ")"
+
+
+def _slug(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "_", s).strip("_").lower()
+
+
+def _fmt(x: float | None, nd: int = 2) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+@dataclass
+class _Group:
+    """The runs of one (source, experiment, variant, data) with their scores."""
+
+    name: str
+    title: str
+    envs: list[str]
+    labels: list[str]
+    algo_of: dict[str, str]
+    taus: list[int]
+    cells: dict[tuple[str, int, str], list[RunScore]] = field(default_factory=dict)
+    paper_overlay: bool = False
+
+    def scores(self, env: str, tau: int, label: str) -> np.ndarray:
+        return np.array(
+            [r.score for r in self.cells.get((env, tau, label), []) if r.score is not None]
+        )
+
+    def tasks(self, tau: int, label: str, envs: Sequence[str] | None = None) -> list[np.ndarray]:
+        return [s for e in (envs or self.envs) if (s := self.scores(e, tau, label)).size]
+
+    def envs_with(self, tau: int, label: str) -> list[str]:
+        return [e for e in self.envs if self.scores(e, tau, label).size]
+
+    def cell_status(self, env: str, tau: int, label: str) -> str:
+        rs = self.cells.get((env, tau, label), [])
+        ok = [r for r in rs if r.ok]
+        eps = min((r.n_episodes for r in ok), default=0)
+        return _status(len(ok), eps, len(rs) - len(ok))
+
+    def complete(self, tau: int, label: str, envs: Sequence[str]) -> bool:
+        return all(self.cell_status(e, tau, label) == "complete" for e in envs)
+
+
+def _groups(runs: Sequence[RunScore]) -> list[_Group]:
+    by: dict[tuple[str, str, str, str], list[RunScore]] = defaultdict(list)
+    for r in runs:
+        by[(r.source, r.experiment, r.variant, r.data)].append(r)
+    out = []
+    for (source, exp, variant, data), rs in sorted(by.items()):
+        if not any(r.score is not None for r in rs):
+            continue  # no reference levels: nothing to normalise
+        envs = sorted({r.env_id for r in rs})
+        algo_of = {r.label: r.algorithm for r in rs}
+        order = {c: i for i, c in enumerate(paper.FIGURE1["CartPole-v1"])}
+        labels = sorted(
+            algo_of,
+            key=lambda lb: (
+                not _is_ckil(algo_of[lb]),
+                order.get(paper.paper_column(algo_of[lb]) or "", 99),
+                lb,
+            ),
+        )
+        name = _slug(f"{source}_{exp}" + ("" if variant == "normal" else f"_{variant}"))
+        if data != "full":
+            name += "_" + _slug(data)
+        g = _Group(
+            name=name,
+            title=f"{exp} · {variant} · {data} data",
+            envs=envs,
+            labels=labels,
+            algo_of=algo_of,
+            taus=sorted({r.tau for r in rs}),
+            paper_overlay=variant == "normal" and all(e in paper.FIGURE1 for e in envs),
+        )
+        for r in rs:
+            g.cells.setdefault((r.env_id, r.tau, r.label), []).append(r)
+        out.append(g)
+    return out
+
+
+def _colors(labels: Sequence[str]) -> dict[str, Any]:
+    cmap = _plt().get_cmap("tab10")
+    return {lb: cmap(i % 10) for i, lb in enumerate(labels)}
+
+
+def _paper_cols(g: _Group) -> dict[str, str]:
+    if not g.paper_overlay:
+        return {}
+    return {lb: c for lb in g.labels if (c := paper.paper_column(g.algo_of[lb]) or "")}
+
+
+# --------------------------------------------------------------------- aggregates
+def _aggregates(
+    g: _Group, rng: np.random.Generator, reps: int
+) -> dict[tuple[int, str], tuple[st.Estimate, st.Estimate, list[str]]]:
+    out = {}
+    for tau in g.taus:
+        for lb in g.labels:
+            envs = g.envs_with(tau, lb)
+            if not envs:
+                continue
+            t = g.tasks(tau, lb)
+            out[(tau, lb)] = (st.iqm(t, rng, reps), st.aggregate_mean(t, rng, reps), envs)
+    return out
+
+
+def _paper_norms(envs: Sequence[str], col: str, tau: int) -> list[float] | None:
+    """The paper's normalised values on ``envs``, or None if one is missing."""
+    vals = [_paper_norm(e, col, tau) for e in envs]
+    return [v for v in vals if v is not None] if vals and None not in vals else None
+
+
+def _paper_aggregate(envs: Sequence[str], col: str, tau: int) -> float | None:
+    vals = _paper_norms(envs, col, tau)
+    return None if vals is None else float(np.mean(vals))
+
+
+def _plot_aggregate(g: _Group, agg: dict[Any, Any], path: Path) -> None:
+    plt = _plt()
+    colors = _colors(g.labels)
+    pcols = _paper_cols(g)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), sharey=True)
+    for k, (ax, what) in enumerate(zip(axes, ("IQM", "mean"))):
+        drawn: set[str] = set()
+        for lb in g.labels:
+            pts = [(tau, agg[(tau, lb)][k]) for tau in g.taus if (tau, lb) in agg]
+            if not pts:
+                continue
+            x = np.array([p[0] for p in pts])
+            m = np.array([p[1].point for p in pts])
+            lo = np.array([p[1].lo for p in pts])
+            hi = np.array([p[1].hi for p in pts])
+            ax.plot(x, m, marker="o", ms=4, color=colors[lb], label=f"{lb} (ours)")
+            ax.fill_between(x, lo, hi, color=colors[lb], alpha=0.18, linewidth=0)
+            col = pcols.get(lb)
+            if col and col not in drawn:
+                drawn.add(col)
+                envs = sorted({e for tau in x for e in agg[(int(tau), lb)][2]})
+                pv = [_paper_aggregate(envs, col, int(tau)) for tau in x]
+                px = [t for t, v in zip(x, pv) if v is not None]
+                py = [v for v in pv if v is not None]
+                if py:
+                    ax.plot(
+                        px,
+                        py,
+                        ls="--",
+                        marker="s",
+                        mfc="none",
+                        color=colors[lb],
+                        lw=1.0,
+                        label=f"{col} (paper)",
+                    )
+        ax.axhline(1.0, ls=":", color="black", lw=1)
+        ax.axhline(0.0, ls=":", color="gray", lw=1)
+        ax.set_xticks(g.taus)
+        ax.set_xlabel("expert trajectories in the training set (τ)")
+        ax.set_title(f"{what} of normalised score · band: 95% stratified-bootstrap CI", fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("normalised score\n(0 = random, 1 = expert)")
+    axes[1].legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), framealpha=0.85)
+    fig.suptitle(f"{g.title} · tasks: {', '.join(g.envs)}", fontsize=10)
+    _save(fig, path)
+
+
+def _save(fig: Any, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+
+
+# ------------------------------------------------------------------------ profiles
+def _thresholds(g: _Group) -> np.ndarray:
+    allv = np.concatenate([g.scores(*k) for k in g.cells] + [np.zeros(1)])
+    lo = max(-1.0, min(0.0, float(allv.min())))
+    hi = max(1.05, float(allv.max()) + 0.05)
+    return np.linspace(lo, hi, 121)
+
+
+def _plot_profiles(g: _Group, rng: np.random.Generator, reps: int, path: Path) -> None:
+    plt = _plt()
+    colors = _colors(g.labels)
+    pcols = _paper_cols(g)
+    thr = _thresholds(g)
+    fig, axes = plt.subplots(1, len(g.taus), figsize=(3.2 * len(g.taus) + 1.8, 3.6), sharey=True)
+    axes = np.atleast_1d(axes)
+    for ax, tau in zip(axes, g.taus):
+        drawn: set[str] = set()
+        for lb in g.labels:
+            t = g.tasks(tau, lb)
+            if not t:
+                continue
+            p, lo, hi = st.performance_profile(t, thr, rng, reps)
+            ax.plot(thr, p, color=colors[lb], lw=1.4, label=f"{lb} (ours)")
+            ax.fill_between(thr, lo, hi, color=colors[lb], alpha=0.15, linewidth=0)
+            col = pcols.get(lb)
+            if col and col not in drawn:
+                drawn.add(col)
+                envs = g.envs_with(tau, lb)
+                pv = _paper_norms(envs, col, tau)
+                if pv is not None:
+                    pp = np.mean(np.array(pv)[None, :] > thr[:, None], axis=1)
+                    ax.step(
+                        thr,
+                        pp,
+                        where="post",
+                        ls="--",
+                        lw=1.0,
+                        color=colors[lb],
+                        label=f"{col} (paper, per-env means)",
+                    )
+        ax.set_title(f"τ = {tau}", fontsize=10)
+        ax.set_xlabel("normalised score threshold t")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("fraction of runs with score > t")
+    handles, labels = axes[0].get_legend_handles_labels()
+    for ax in axes[1:]:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    fig.legend(handles, labels, fontsize=7, loc="center right", framealpha=0.85)
+    fig.suptitle(f"Performance profiles · {g.title} · band: 95% CI", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1 - 1.9 / (3.2 * len(g.taus) + 1.8), 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# -------------------------------------------------------- probability of improvement
+def _pairs(g: _Group) -> list[tuple[str, str]]:
+    ck = [lb for lb in g.labels if _is_ckil(g.algo_of[lb])]
+    base = [lb for lb in g.labels if not _is_ckil(g.algo_of[lb])]
+    return [(x, y) for x in ck for y in base]
+
+
+def _poi(
+    g: _Group, rng: np.random.Generator, reps: int
+) -> dict[tuple[int, str, str], tuple[st.Estimate, list[str], float | None]]:
+    out = {}
+    pcols = _paper_cols(g)
+    for tau in g.taus:
+        for x, y in _pairs(g):
+            envs = [e for e in g.envs_with(tau, x) if e in g.envs_with(tau, y)]
+            if not envs:
+                continue
+            est = st.probability_of_improvement(
+                g.tasks(tau, x, envs), g.tasks(tau, y, envs), rng, reps
+            )
+            pv = None
+            cx, cy = pcols.get(x), pcols.get(y)
+            if cx and cy:
+                px, py = _paper_norms(envs, cx, tau), _paper_norms(envs, cy, tau)
+                if px is not None and py is not None:
+                    pv = float(np.mean([(a > b) + 0.5 * (a == b) for a, b in zip(px, py)]))
+            out[(tau, x, y)] = (est, envs, pv)
+    return out
+
+
+def _plot_poi(g: _Group, poi: dict[Any, Any], path: Path) -> None:
+    plt = _plt()
+    pairs = _pairs(g)
+    colors = _colors(g.labels)
+    fig, axes = plt.subplots(
+        1, len(g.taus), figsize=(2.8 * len(g.taus) + 2.5, 0.45 * len(pairs) + 1.6), sharey=True
+    )
+    axes = np.atleast_1d(axes)
+    ys = np.arange(len(pairs))[::-1]
+    for ax, tau in zip(axes, g.taus):
+        for yv, (x, y) in zip(ys, pairs):
+            if (tau, x, y) not in poi:
+                continue
+            est, _, pv = poi[(tau, x, y)]
+            ax.barh(yv, est.hi - est.lo, left=est.lo, height=0.55, color=colors[y], alpha=0.55)
+            ax.plot([est.point], [yv], "|", color="black", ms=14, mew=2)
+            if pv is not None:
+                ax.plot([pv], [yv], "D", mfc="none", color="black", ms=6)
+        ax.axvline(0.5, ls="--", color="gray", lw=1)
+        ax.set_xlim(-0.02, 1.02)
+        ax.set_title(f"τ = {tau}", fontsize=10)
+        ax.set_xlabel("P(X > Y)")
+        ax.grid(alpha=0.3, axis="x")
+    axes[0].set_yticks(ys)
+    axes[0].set_yticklabels([f"{x} > {y}" for x, y in pairs], fontsize=8)
+    fig.suptitle(
+        f"Probability of improvement · {g.title} · bar: 95% CI, tick: ours, ◇: paper "
+        "(fraction of environments where its CKIL mean is higher)",
+        fontsize=9,
+    )
+    _save(fig, path)
+
+
+# ----------------------------------------------------------------- paired differences
+def _paired(
+    g: _Group, rng: np.random.Generator, reps: int
+) -> list[tuple[str, int, str, str, st.Estimate | None, int, int, str, float | None]]:
+    bcs = [lb for lb in g.labels if g.algo_of[lb] == "bc"]
+    if not bcs:
+        return []
+    bc = "bc" if "bc" in bcs else bcs[0]
+    out = []
+    pcols = _paper_cols(g)
+    for env in g.envs:
+        for tau in g.taus:
+            ref = {r.draw: r for r in g.cells.get((env, tau, bc), []) if r.ok}
+            for lb in g.labels:
+                if lb == bc or (env, tau, lb) not in g.cells:
+                    continue
+                mine = [r for r in g.cells[(env, tau, lb)] if r.ok]
+                pairs = [(r.ret, ref[r.draw].ret) for r in mine if r.draw in ref]
+                unpaired = len(mine) - len(pairs)
+                est = None
+                if pairs:
+                    a = np.array(pairs)
+                    est = st.paired_difference(a[:, 0], a[:, 1], rng, reps)
+                pd = None
+                cx, cb = pcols.get(lb), pcols.get(bc)
+                if cx and cb:
+                    vx = paper.FIGURE1[env][cx].get(tau)
+                    vb = paper.FIGURE1[env][cb].get(tau)
+                    pd = None if vx is None or vb is None else vx - vb
+                status = _status(
+                    len(pairs),
+                    min(
+                        [r.n_episodes for r in mine] + [r.n_episodes for r in ref.values()],
+                        default=0,
+                    ),
+                )
+                out.append((env, tau, lb, bc, est, len(pairs), unpaired, status, pd))
+    return out
+
+
+# ------------------------------------------------------------------------ the section
+_READ_ME = (
+    "Scores are normalised per environment, (return − random) / (expert − random), with the "
+    "levels of each environment's reference row. **IQM**: mean of the middle 50% of all runs "
+    "of all environments pooled; **mean**: mean over environments of each environment's mean; "
+    "**performance profile**: fraction of runs whose score exceeds a threshold; "
+    "**P(X > Y)**: probability that a random run of X beats a random run of Y on the same "
+    "environment (ties ½), averaged over environments. Intervals: 95% percentile intervals of "
+    "a stratified bootstrap (runs resampled with replacement within each environment). "
+    "docs/benchmark.md explains how to read them."
+)
+
+
+def stats_section(
+    rows: Sequence[dict[str, Any]],
+    out_dir: str | Path,
+    rng: np.random.Generator,
+    reps: int = 2000,
+    source: str = "results",
+    heading: str = "##",
+) -> tuple[str, list[str]]:
+    """Markdown of the statistics section and the names of the figures written to
+    ``out_dir``. ``rows``: reference rows and each run's latest row."""
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError("rng must be a numpy.random.Generator (np.random.default_rng(seed))")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = run_scores(rows, source)
+    groups = _groups(runs)
+    h, hh = heading, heading + "#"
+    md = [f"{h} Statistics: normalised scores, IQM, bootstrap CIs", ""]
+    figures: list[str] = []
+    if not groups:
+        md += ["No group of runs has reference levels to normalise with.", ""]
+        return "\n".join(md), figures
+    md += [_READ_ME, "", *_completeness(runs), "", *_levels_table(rows, groups), ""]
+    md += [f"Bootstrap: {reps} resamples per estimate, one numpy Generator for the section.", ""]
+    for g in groups:
+        md += [f"{hh} {g.title}", "", f"Tasks: {', '.join(g.envs)}.", ""]
+        agg = _aggregates(g, rng, reps)
+        p1 = f"stats_{g.name}_aggregate.png"
+        _plot_aggregate(g, agg, out / p1)
+        p2 = f"stats_{g.name}_profiles.png"
+        _plot_profiles(g, rng, reps, out / p2)
+        figures += [p1, p2]
+        md += [f"![{p1}]({p1})", "", *_aggregate_table(g, agg), "", f"![{p2}]({p2})", ""]
+        poi = _poi(g, rng, reps)
+        if poi:
+            p3 = f"stats_{g.name}_poi.png"
+            _plot_poi(g, poi, out / p3)
+            figures.append(p3)
+            md += [f"![{p3}]({p3})", "", *_poi_table(g, poi), ""]
+        paired = _paired(g, rng, reps)
+        if paired:
+            md += [*_paired_table(paired), ""]
+    return "\n".join(md), figures
+
+
+def _completeness(runs: Sequence[RunScore]) -> list[str]:
+    cells: dict[tuple[Any, ...], list[RunScore]] = defaultdict(list)
+    for r in runs:
+        cells[(r.experiment, r.env_id, r.variant, r.data, r.tau, r.label)].append(r)
+    incomplete = 0
+    for rs in cells.values():
+        ok = [r for r in rs if r.ok]
+        if (
+            _status(len(ok), min((r.n_episodes for r in ok), default=0), len(rs) - len(ok))
+            != "complete"
+        ):
+            incomplete += 1
+    reps = sorted({sum(r.ok for r in rs) for rs in cells.values()})
+    eps = sorted({r.n_episodes for r in runs if r.ok})
+    if not incomplete:
+        return [
+            f"All {len(cells)} cells have the protocol's {PROTOCOL_REPEATS} repeats of "
+            f"{PROTOCOL_EPISODES} evaluation episodes."
+        ]
+    return [
+        f"> **Incomplete relative to the protocol.** {incomplete} of {len(cells)} cells "
+        f"(environment × τ × method) have fewer than the protocol's {PROTOCOL_REPEATS} repeats "
+        f"or {PROTOCOL_EPISODES} evaluation episodes (repeats per cell here: "
+        f"{', '.join(map(str, reps))}; evaluation episodes per run: {', '.join(map(str, eps))}). "
+        "Every such cell is marked **incomplete** below and still shown. With so few runs per "
+        "environment the bootstrap intervals are wide and, being percentile intervals of a "
+        "handful of values, too narrow rather than too wide: read them as a lower bound on "
+        "the uncertainty."
+    ]
+
+
+def _levels_table(rows: Sequence[dict[str, Any]], groups: Sequence[_Group]) -> list[str]:
+    envs = sorted({e for g in groups for e in g.envs})
+    lines = [
+        "| environment | variant | expert level | random level | paper's expert | paper's random |",
+        "|---|---|---|---|---|---|",
+    ]
+    seen = set()
+    for r in rows:
+        if r.get("type") != "reference" or r["env_id"] not in envs:
+            continue
+        key = (r["env_id"], r["variant"], json.dumps(r["pool"], sort_keys=True))
+        if key in seen:
+            continue
+        seen.add(key)
+        pe, pr = paper.LEVELS.get(r["env_id"], (None, None))
+        lines.append(
+            f"| {r['env_id']} | {r['variant']} | {_fmt(r['expert']['mean'], 1)} | "
+            f"{_fmt(r['random']['mean'], 1)} | {_fmt(pe, 0)} | {_fmt(pr, 0)} |"
+        )
+    return lines
+
+
+def _aggregate_table(g: _Group, agg: dict[Any, Any]) -> list[str]:
+    pcols = _paper_cols(g)
+    lines = [
+        "| τ | method | IQM [95% CI] | mean [95% CI] | runs per environment | paper (mean of env means) | cells |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for tau in g.taus:
+        for lb in g.labels:
+            if (tau, lb) not in agg:
+                continue
+            i, m, envs = agg[(tau, lb)]
+            n = [len(g.scores(e, tau, lb)) for e in envs]
+            col = pcols.get(lb)
+            pv = _paper_aggregate(envs, col, tau) if col else None
+            missing = [e for e in g.envs if e not in envs]
+            status = "complete" if g.complete(tau, lb, envs) and not missing else "**incomplete**"
+            if missing:
+                status += f" (no runs on {', '.join(missing)})"
+            lines.append(
+                f"| {tau} | {lb} | {i.fmt()} | {m.fmt()} | {'/'.join(map(str, n))} | "
+                f"{_fmt(pv)}{f' ({col})' if pv is not None else ''} | {status} |"
+            )
+    return lines
+
+
+def _poi_table(g: _Group, poi: dict[Any, Any]) -> list[str]:
+    lines = [
+        "| τ | X | Y | P(X > Y) [95% CI] | environments | paper | cells |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (tau, x, y), (est, envs, pv) in sorted(poi.items()):
+        done = g.complete(tau, x, envs) and g.complete(tau, y, envs)
+        lines.append(
+            f"| {tau} | {x} | {y} | {est.fmt()} | {len(envs)} | {_fmt(pv)} | "
+            f"{'complete' if done else '**incomplete**'} |"
+        )
+    return lines
+
+
+def _paired_table(paired: Sequence[tuple[Any, ...]]) -> list[str]:
+    bc = paired[0][3]
+    lines = [
+        f"Paired difference of mean return against `{bc}` per cell (runs trained on the same "
+        "drawn data; return units).",
+        "",
+        f"| environment | τ | method | method − {bc} [95% CI] | pairs | paper (CKIL − BC etc.) | cell |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for env, tau, lb, _, est, n, unpaired, status, pd in paired:
+        e = est.fmt(1) if est is not None else "-"
+        extra = f" ({unpaired} unpaired)" if unpaired else ""
+        lines.append(f"| {env} | {tau} | {lb} | {e} | {n}{extra} | {_fmt(pd, 0)} | {status} |")
+    return lines
+
+
+# ------------------------------------------------------------------ explain the paper
+@dataclass(frozen=True)
+class ExplainRow:
+    """One paper curve (environment, method) and its closest configuration of ours."""
+
+    env_id: str
+    method: str  # the paper's column name
+    config: str | None  # None: no configuration of ours runs this method
+    taus: tuple[int, ...]
+    differences: tuple[float, ...]  # ours − paper at each τ in ``taus``
+    max_abs: float
+    min_repeats: int
+    min_episodes: int
+    candidates: int
+
+    @property
+    def complete(self) -> bool:
+        return self.min_repeats >= PROTOCOL_REPEATS and self.min_episodes >= PROTOCOL_EPISODES
+
+
+def _config_curves(
+    runs: Iterable[RunScore], experts: Sequence[str]
+) -> dict[tuple[str, str, str], dict[int, tuple[float, int, int]]]:
+    """(env, paper column, config) -> tau -> (mean return over repeats, repeats, min episodes)."""
+    acc: dict[tuple[str, str, str], dict[int, list[RunScore]]] = defaultdict(
+        lambda: defaultdict(list)
+    )
+    for r in runs:
+        col = paper.paper_column(r.algorithm)
+        if (
+            r.ok
+            and r.variant == "normal"
+            and r.env_id in paper.FIGURE1
+            and col
+            and (r.expert in experts)
+        ):
+            acc[(r.env_id, col, r.config)][r.tau].append(r)
+    return {
+        k: {
+            tau: (float(np.mean([r.ret for r in rs])), len(rs), min(r.n_episodes for r in rs))
+            for tau, rs in per.items()
+        }
+        for k, per in acc.items()
+    }
+
+
+def explain_paper(
+    runs: Sequence[RunScore], experts: Sequence[str] = ("zoo",)
+) -> tuple[list[ExplainRow], list[ExplainRow]]:
+    """(closest, all): for every (environment, method) curve of the paper's Figure 1, the
+    configuration of ours with the smallest max |ours − paper| over the τ both have (ties:
+    more τ compared), and every candidate sorted the same way. Only runs on data of the
+    given pool ``experts`` are candidates (the paper's data came from RL-Zoo agents,
+    ckil's ``zoo`` experts)."""
+    curves = _config_curves(runs, experts)
+    closest: list[ExplainRow] = []
+    every: list[ExplainRow] = []
+    for env, cols in paper.FIGURE1.items():
+        for col, pts in cols.items():
+            cands = []
+            for (e, c, cfg), ours in curves.items():
+                if e != env or c != col:
+                    continue
+                taus = tuple(t for t in sorted(ours) if t in pts)
+                if not taus:
+                    continue
+                diffs = tuple(ours[t][0] - pts[t] for t in taus)
+                cands.append(
+                    ExplainRow(
+                        env,
+                        col,
+                        cfg,
+                        taus,
+                        diffs,
+                        float(max(abs(d) for d in diffs)),
+                        min(ours[t][1] for t in taus),
+                        min(ours[t][2] for t in taus),
+                        0,
+                    )
+                )
+            cands.sort(key=lambda r: (r.max_abs, -len(r.taus), r.config or ""))
+            n = len(cands)
+            cands = [dataclasses.replace(r, candidates=n) for r in cands]
+            every += cands
+            closest.append(
+                cands[0] if cands else ExplainRow(env, col, None, (), (), math.nan, 0, 0, 0)
+            )
+    return closest, every
+
+
+def explain_section(
+    runs: Sequence[RunScore], heading: str = "##", experts: Sequence[str] = ("zoo",)
+) -> str:
+    """The "explain the paper" table: paper row — our closest configuration — max |diff|."""
+    closest, every = explain_paper(runs, experts)
+    sources = sorted({r.source for r in runs})
+    md = [
+        f"{heading} Explain the paper: which of our configurations each paper curve resembles",
+        "",
+        "For every method's curve in the paper's Figure 1 (mean return against τ), the "
+        "configuration of ours (data: full or subsampled; inputs: normalised or raw; "
+        "training budget; for CKIL, the reading) whose mean return over repeats is closest, "
+        "measured as the largest |ours − paper| over the τ both have. The paper's values are "
+        "read off its plots (±10 CartPole and LunarLander, ±5 Acrobot), so distances below "
+        "that are a match. Configurations compared with fewer τ are easier to match; the τ "
+        f"column says which were compared. Results searched: {', '.join(sources)}; only runs "
+        f"on data of the {', '.join(f'`{e}`' for e in experts)} expert pools (the paper's "
+        "RL-Zoo experts) are candidates.",
+        "",
+        "| paper row | our closest configuration | τ compared | ours − paper at each τ | max \\|difference\\| | repeats | status | candidates |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in closest:
+        if r.config is None:
+            md.append(
+                f"| {r.method} · {r.env_id} | none: this method has no result of ours | - | - | - | - | not run | 0 |"
+            )
+            continue
+        md.append(_explain_line(r))
+    md += [
+        "",
+        "<details><summary>Every candidate configuration, closest first</summary>",
+        "",
+        "| paper row | configuration | τ compared | ours − paper at each τ | max \\|difference\\| | repeats | status | candidates |",
+        "|---|---|---|---|---|---|---|---|",
+        *[_explain_line(r) for r in every],
+        "",
+        "</details>",
+        "",
+    ]
+    return "\n".join(md)
+
+
+def _explain_line(r: ExplainRow) -> str:
+    status = _status(r.min_repeats, r.min_episodes)
+    diffs = ", ".join(f"{d:+.0f}" for d in r.differences)
+    return (
+        f"| {r.method} · {r.env_id} | {r.config} | {', '.join(map(str, r.taus))} | {diffs} | "
+        f"{r.max_abs:.0f} | {r.min_repeats} | {status} | {r.candidates} |"
+    )

@@ -1,0 +1,241 @@
+"""The statistics section and the "explain the paper" table, on hand-made result rows."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ckil.bench import paper
+from ckil.bench import stats_report as sr
+
+POOL = {"expert": "zoo", "size": 1000, "seed": 0, "epsilon": 0.0}
+
+
+def ref(env, expert=500.0, random=20.0, variant="normal", pool=POOL):
+    return {
+        "type": "reference",
+        "env_id": env,
+        "variant": variant,
+        "pool": pool,
+        "expert": {"mean": expert},
+        "random": {"mean": random},
+    }
+
+
+def run(
+    env,
+    tau,
+    label,
+    repeat,
+    ret,
+    *,
+    algo=None,
+    episodes=300,
+    stride=1,
+    status="ok",
+    pool=POOL,
+    data_seed=None,
+    cfg=None,
+):
+    return {
+        "type": "run",
+        "experiment": "figure1",
+        "env_id": env,
+        "variant": "normal",
+        "tau": tau,
+        "label": label,
+        "algorithm": algo or label,
+        "repeat": repeat,
+        "status": status,
+        "pool": pool,
+        "subsample": {"stride": stride, "offset": 0},
+        "seeds": {"data": 1000 + repeat if data_seed is None else data_seed},
+        "episodes": [repeat, repeat + 7],
+        "algo_config": cfg if cfg is not None else {"steps": 100},
+        "eval": {"mean": ret, "n_episodes": episodes},
+    }
+
+
+def test_scores_are_normalised_with_the_reference_levels():
+    rows = [ref("CartPole-v1", 500.0, 20.0), run("CartPole-v1", 1, "bc", 0, 260.0)]
+    (r,) = sr.run_scores(rows)
+    assert r.score == pytest.approx((260.0 - 20.0) / 480.0)
+    other = dict(POOL, expert="heuristic")
+    (r,) = sr.run_scores([ref("CartPole-v1"), run("CartPole-v1", 1, "bc", 0, 260.0, pool=other)])
+    assert r.score is None  # no reference for that pool: never normalised with another's
+    (r,) = sr.run_scores([ref("CartPole-v1"), run("CartPole-v1", 1, "bc", 0, 1.0, status="failed")])
+    assert r.score is None and not r.ok
+    with pytest.raises(ValueError, match="twice"):
+        sr.run_scores([run("CartPole-v1", 1, "bc", 0, 1.0), run("CartPole-v1", 1, "bc", 0, 2.0)])
+
+
+def test_paired_difference_matches_runs_by_drawn_data(tmp_path):
+    env = "CartPole-v1"
+    bc = {0: 100.0, 1: 200.0, 2: 300.0}
+    ck = {0: 150.0, 1: 180.0, 2: 330.0}
+    rows = [ref(env)]
+    # rows in scrambled order; ckil's repeat numbers shifted, so pairing by repeat index
+    # would be wrong: the drawn data (seed + episodes) decides
+    for k in (2, 0, 1):
+        rows.append(run(env, 1, "bc", k, bc[k]))
+    for k in (1, 2, 0):
+        r = run(env, 1, "ckil", k + 10, ck[k], data_seed=1000 + k)
+        r["episodes"] = [k, k + 7]
+        rows.append(r)
+    rows.append(run(env, 1, "ckil", 99, 0.0, data_seed=5))  # no partner
+    md, _ = sr.stats_section(rows, tmp_path, np.random.default_rng(0), reps=200)
+    line = next(ln for ln in md.splitlines() if ln.startswith(f"| {env} | 1 | ckil |"))
+    assert f"| {np.mean([50.0, -20.0, 30.0]):.1f} [" in line
+    assert "| 3 (1 unpaired) |" in line
+
+
+def _full_rows(n_rep=10, episodes=300):
+    rows = [ref(e, *paper.LEVELS[e]) for e in paper.FIGURE1]
+    rng = np.random.default_rng(0)
+    for env in paper.FIGURE1:
+        ex, rd = paper.LEVELS[env]
+        for tau in (1, 3):
+            for k in range(n_rep):
+                rows.append(
+                    run(
+                        env, tau, "bc", k, rd + (ex - rd) * rng.uniform(0.5, 1.0), episodes=episodes
+                    )
+                )
+                rows.append(
+                    run(
+                        env,
+                        tau,
+                        "ckil",
+                        k,
+                        rd + (ex - rd) * rng.uniform(0.0, 0.6),
+                        episodes=episodes,
+                    )
+                )
+    return rows
+
+
+def test_section_marks_incomplete_cells_and_never_hides_them(tmp_path):
+    md, figs = sr.stats_section(
+        _full_rows(n_rep=3, episodes=50), tmp_path, np.random.default_rng(0), reps=100
+    )
+    assert "Incomplete relative to the protocol" in md
+    assert "12 of 12 cells" in md
+    assert "3/10 repeats, 50/300 episodes" in md
+    rows_shown = [ln for ln in md.splitlines() if ln.startswith("| 1 | ckil |")]
+    assert rows_shown and all("**incomplete**" in ln for ln in rows_shown)
+    for f in figs:
+        assert (tmp_path / f).stat().st_size > 1000
+    assert {
+        "stats_results_figure1_aggregate.png",
+        "stats_results_figure1_profiles.png",
+        "stats_results_figure1_poi.png",
+    } <= set(figs)
+
+
+def test_section_complete_run_and_its_numbers(tmp_path):
+    rows = _full_rows()
+    md, _ = sr.stats_section(rows, tmp_path, np.random.default_rng(0), reps=300)
+    assert "All 12 cells have the protocol's 10 repeats" in md
+    assert "**incomplete**" not in md
+    # the table's IQM is the estimator's on the same normalised scores
+    runs = sr.run_scores(rows)
+    tasks = [
+        np.array([r.score for r in runs if r.env_id == e and r.tau == 1 and r.label == "ckil"])
+        for e in sorted(paper.FIGURE1)
+    ]
+    from ckil.bench.stats import iqm, probability_of_improvement
+
+    line = next(ln for ln in md.splitlines() if ln.startswith("| 1 | ckil |"))
+    assert f"| {iqm(tasks).point:.2f} [" in line
+    bc = [
+        np.array([r.score for r in runs if r.env_id == e and r.tau == 1 and r.label == "bc"])
+        for e in sorted(paper.FIGURE1)
+    ]
+    p = probability_of_improvement(tasks, bc).point
+    line = next(ln for ln in md.splitlines() if ln.startswith("| 1 | ckil | bc |"))
+    assert f"| {p:.2f} [" in line
+    # the paper's P(CKIL > BC) at tau = 1: its CKIL mean is above its BC mean everywhere
+    assert line.split("|")[6].strip() == "1.00"
+    # deterministic given the generator's seed
+    md2, _ = sr.stats_section(rows, tmp_path, np.random.default_rng(0), reps=300)
+    assert md == md2
+
+
+def test_explain_paper_finds_the_closest_configuration():
+    env = "CartPole-v1"
+    pts = paper.FIGURE1[env]["BC"]
+    rows = []
+    for tau, v in pts.items():
+        for k in range(2):
+            rows.append(
+                run(
+                    env,
+                    tau,
+                    "bc_near",
+                    k,
+                    v + 4.0,
+                    algo="bc",
+                    stride=20,
+                    cfg={"normalize_obs": False, "steps": 10000},
+                )
+            )
+            rows.append(
+                run(
+                    env,
+                    tau,
+                    "bc_far",
+                    k,
+                    v + 100.0 * (tau == 3),
+                    algo="bc",
+                    cfg={"normalize_obs": True, "steps": 10000},
+                )
+            )
+            # heuristic-expert data is not the paper's set-up: never a candidate
+            rows.append(
+                run(env, tau, "bc_heur", k, v, algo="bc", pool=dict(POOL, expert="heuristic"))
+            )
+    closest, every = sr.explain_paper(sr.run_scores(rows, "mine"))
+    by = {(r.env_id, r.method): r for r in closest}
+    bc = by[(env, "BC")]
+    assert "`bc_near`" in bc.config and "every 20th transition" in bc.config
+    assert "raw inputs" in bc.config
+    assert bc.max_abs == pytest.approx(4.0)
+    assert bc.taus == (1, 3, 7, 10, 15) and bc.min_repeats == 2 and not bc.complete
+    assert bc.candidates == 2
+    assert [r.max_abs for r in every if r.method == "BC" and r.env_id == env] == [4.0, 100.0]
+    assert by[(env, "EDM")].config is None  # not run: listed, not hidden
+    md = sr.explain_section(sr.run_scores(rows, "mine"))
+    assert "| BC · CartPole-v1 | `bc_near`" in md
+    assert "| EDM · CartPole-v1 | none" in md
+    assert "**incomplete** (2/10 repeats)" in md
+
+
+def test_study_rows_are_read_and_paired(tmp_path):
+    path = tmp_path / "study.jsonl"
+    recs = [
+        {
+            "env": "Acrobot-v1",
+            "tau": 1,
+            "stride": 1,
+            "seed": s,
+            "variant": v,
+            "expert": "zoo",
+            "eval_episodes": 100,
+            "episodes": [s],
+            "config": {"steps": 10},
+            "mean": m,
+        }
+        for s, v, m in [(0, "bc", -90.0), (0, "ckil_default", -80.0), (1, "bc", -100.0)]
+    ]
+    path.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    rows = sr.load_result_rows(path)
+    runs = sr.run_scores(rows, "study")
+    assert [r.algorithm for r in runs] == ["bc", "ckil", "bc"]
+    assert runs[0].draw == runs[1].draw != runs[2].draw
+    path.write_text('{"env": "x"}\n')
+    from ckil.errors import FormatError
+
+    with pytest.raises(FormatError, match="line 1"):
+        sr.load_result_rows(path)
