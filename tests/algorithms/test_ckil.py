@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ckil.algorithms import make_learner
+from ckil.algorithms.ckil import _TorchStats, balance_loss
 from ckil.data import Dataset, Episode, to_transitions
 from ckil.errors import CkilError, ConfigError, DataError
 from ckil.evaluation import evaluate, random_return
@@ -60,19 +61,90 @@ def test_pi_star_range_is_logged_before_training(cartpole, caplog):
     assert "per-point optimum A/B" in caplog.text
 
 
-def test_literal_reading_is_mis_scaled_below_one_half(cartpole):
-    """The notes' diagnostic: with the action as a Gaussian coordinate and the constants kept,
-    P-hat / T-hat at data points sits near (2 pi)^(-1/2) = 0.40, below 1/2."""
+def _separated_episode(seed=0):
+    """One episode through the 25 points of a 5 x 5 grid spaced 1 apart (in a random order,
+    random actions): at h1 = 0.01 (kernel std 0.1) every point's only kernel neighbour is
+    itself."""
+    rng = np.random.default_rng(seed)
+    g = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0)), -1).reshape(-1, 2) - 2.0
+    obs = g[rng.permutation(25)]
+    return Dataset((Episode(obs, rng.integers(2, size=24), None, False, True),), 2)
+
+
+def test_paper_bandwidth_is_table_1(cartpole):
     fit = make_learner("ckil", preset="paper", mode="exact", steps=1).fit(cartpole)
-    ps = fit.log.info["pi_star"]
-    assert ps["median"] < 0.5
     assert fit.log.info["bandwidth"]["h1"] == 0.01  # Table 1, CartPole, tau = 1
+    assert fit.log.info["h3"] == pytest.approx(0.01 ** (5 / 4))  # h1^((m+1)/m), m = 4
 
 
-def test_paper_preset_runs_minibatch(cartpole):
-    fit = make_learner("ckil", preset="paper", steps=20).fit(cartpole)
-    assert fit.log.info["mode"] == "minibatch"
-    assert len(fit.log.records) >= 1
+@pytest.mark.parametrize("mode", ["exact", "minibatch"])
+def test_literal_reading_learns_the_algebras_pi_star(mode):
+    """The notes' diagnostic: with the action as a Gaussian coordinate and the constants kept,
+    P-hat / T-hat at an isolated data point is exactly (2 pi)^(-1/2) = 0.3989, below 1/2, and
+    the paper's Algorithm 1 (minibatch CKDE, eq. (6)'s sums) drives pi(a'_j | s'_j) there."""
+    data = _separated_episode()
+    fit = make_learner("ckil", preset="paper", mode=mode, h1=0.01, steps=300).fit(data)
+    assert fit.log.info["mode"] == mode
+    ps = fit.log.info["pi_star"]
+    for k in ("min", "median", "max"):
+        assert ps[k] == pytest.approx(1 / np.sqrt(2 * np.pi), rel=1e-6)
+    q = to_transitions(data).quadruples()
+    pi = fit.policy.action_probabilities(q.next_states)[np.arange(len(q)), q.next_actions]
+    # exact mode converges at every point; minibatch CKDE (batches of 64 drawn with
+    # replacement from 23 tuples) is noisier, but its typical point sits there too.
+    off = np.abs(pi - 1 / np.sqrt(2 * np.pi))
+    assert (off.max() if mode == "exact" else np.median(off)) < 0.05, pi
+    assert np.all(pi < 0.6)
+
+
+@pytest.mark.parametrize("weighting", ["sum", "mean", "normalized"])
+def test_balance_loss_by_hand(weighting):
+    import torch
+
+    probs = torch.tensor([[0.25, 0.75], [0.5, 0.5]], dtype=torch.float64)
+    stats = _TorchStats(
+        state_index=torch.tensor([0, 0, 1]),
+        actions=torch.tensor([0, 1, 1]),
+        A=torch.tensor([0.2, 0.6, 0.0], dtype=torch.float64),
+        B=torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64),
+        C=torch.tensor([0.1, 0.5, 0.3], dtype=torch.float64),
+    )
+    # quad_j = B pi^2 - 2 A pi + C
+    quad = [0.0625 - 0.1 + 0.1, 0.5625 - 0.9 + 0.5, 0.3]
+    plogp = [0.25 * np.log(0.25) + 0.75 * np.log(0.75), np.log(0.5)]  # both negative
+    want_bal = {
+        "sum": sum(quad),
+        "mean": sum(quad) / (3 * 5),  # n_j = 3 balance points, n_cond = 5
+        "normalized": (quad[0] / 1.0 + quad[1] / 1.0 + 0.0) / 3,  # B = 0: weight 0
+    }[weighting]
+    want_ent = 0.1 * (sum(plogp) if weighting == "sum" else np.mean(plogp))
+    bal, ent = balance_loss(probs, stats, weighting, 0.1, 5)
+    assert bal.item() == pytest.approx(want_bal, rel=1e-12)
+    assert ent.item() == pytest.approx(want_ent, rel=1e-12)
+    assert ent.item() < 0  # lam * sum p log p: minimising it raises the entropy
+
+
+# lam large enough for the entropy term to dominate each weighting's balance term on this data
+# (measured: the balance term is ~6e5 with sum, ~1.3 with mean, ~0.01 with normalized).
+ENTROPY_DOMINATES = {"sum": 1e7, "mean": 100.0, "normalized": 1.0}
+
+
+@pytest.mark.parametrize("weighting", ["sum", "mean", "normalized"])
+def test_entropy_term_pulls_towards_uniform(cartpole, weighting):
+    """Large lam gives a near-uniform policy, lam = 0 a confident one (a flipped sign in the
+    entropy term would make large lam give the most confident policy of all)."""
+    x = cartpole[0].observations
+
+    def entropy(lam):
+        fit = make_learner(
+            "ckil", loss_weighting=weighting, lam=lam, steps=100, h1=0.01, batch_size=0
+        ).fit(cartpole)
+        p = fit.policy.action_probabilities(x)
+        return float(-(p * np.log(np.clip(p, 1e-30, 1))).sum(1).mean())
+
+    if weighting == "normalized":  # the data do not make any policy near-uniform
+        assert entropy(0.0) < 0.2
+    assert entropy(ENTROPY_DOMINATES[weighting]) > 0.6  # ln 2 = 0.693 is uniform
 
 
 @pytest.mark.parametrize("mode", ["exact", "minibatch"])

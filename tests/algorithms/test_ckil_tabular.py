@@ -48,6 +48,39 @@ def test_policy_reaches_balance_optimum_without_entropy():
     np.testing.assert_allclose(fit.policy.table[visited], star, atol=0.02)
 
 
+@pytest.mark.parametrize("weighting", ["sum", "mean", "normalized"])
+def test_one_step_from_uniform_matches_the_closed_form(weighting):
+    """At uniform pi (zero logits) the entropy's gradient through the softmax vanishes and the
+    balance term's is -(2 w / C)(A_{s'a'} - mean_a A_{s'a}), with w = 1 (sum),
+    1 / (n_cells C n_tuples) (mean) or 1 / B_{s'} (normalized). One SGD step of size lr moves
+    the logits by lr times minus that; cells that are never a next state stay uniform."""
+    from ckil.data import to_transitions
+    from ckil.envs import mountaincar_grid
+
+    pool = collect("MountainCar-v0", "heuristic", 1, seed=0, epsilon=0.05)
+    lr = 1e4 if weighting == "mean" else 0.5  # mean's w is ~1e-5: a visible step needs a big lr
+    fit = make_learner("ckil_tabular", loss_weighting=weighting, steps=1, lr=lr).fit(pool)
+    q = to_transitions(pool).quadruples()
+    g = mountaincar_grid(15)
+    est = CountingEstimator(g.n_states, 3).fit(
+        g.index(q.states), q.actions, g.index(q.next_states), q.next_actions
+    )
+    A, B = est.balance_statistics()
+    visited = np.flatnonzero(est.eta_sas_.sum(axis=(0, 1)) > 0)
+    w = {
+        "sum": np.ones(visited.size),
+        "mean": np.full(visited.size, 1.0 / (visited.size * 3 * len(q))),
+        "normalized": 1.0 / B[visited],
+    }[weighting]
+    Av = A[visited]
+    logits = lr * (2 * w[:, None] / 3) * (Av - Av.mean(1, keepdims=True))
+    want = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
+    np.testing.assert_allclose(fit.policy.table[visited], want, rtol=1e-9, atol=1e-12)
+    others = np.setdiff1d(np.arange(g.n_states), visited)
+    np.testing.assert_allclose(fit.policy.table[others], 1 / 3)
+    assert np.abs(want - 1 / 3).max() > 1e-3  # the step really moved the table
+
+
 def test_kl_to_expert_falls_with_more_trajectories():
     pool = collect("MountainCar-v0", "heuristic", 15, seed=0, epsilon=0.05)
     ref = collect("MountainCar-v0", "heuristic", 5, seed=999, epsilon=0.05)
@@ -59,4 +92,5 @@ def test_kl_to_expert_falls_with_more_trajectories():
         )
         for tau in (1, 15)
     }
-    assert kl[15] < kl[1] < empirical_kl(expert, RandomPolicy(3), states) + 0.5
+    # Better than a uniform policy already from one trajectory, and better still from 15.
+    assert kl[15] < kl[1] < empirical_kl(expert, RandomPolicy(3), states)

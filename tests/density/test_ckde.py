@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ckil.density import ConditionalKDE
+from ckil.density import ConditionalKDE, default_h3
 from ckil.errors import CkilError, ConfigError, DataError
 
 
@@ -71,16 +71,75 @@ def _data(n=14, d=3, c=3, seed=0):
 @pytest.mark.parametrize("normalize", [True, False])
 @pytest.mark.parametrize("backend", ["dense", "neighbors"])
 def test_statistics_match_brute_force(kind, balance, normalize, backend):
+    """Three different bandwidths, given to the brute force as literals (not read back from
+    the estimator), so a swap of any two of h1, h2, h3 fails."""
     s, a, s2, a2 = _data()
-    h1 = 0.5
     kde = ConditionalKDE(
-        h1, action_kernel=kind, normalize=normalize, backend=backend, tol=1e-300, max_block=50
+        0.5,
+        0.8,
+        0.3,
+        action_kernel=kind,
+        normalize=normalize,
+        backend=backend,
+        tol=1e-300,
+        max_block=50,
     )
     kde.fit(s, a, s2, a2, n_actions=3)
     st = kde.balance_statistics(balance)
-    A, B, C = brute_force(s, a, s2, a2, kde.h1_, kde.h2_, kde.h3_, kind, normalize, balance, 3)
+    A, B, C = brute_force(s, a, s2, a2, 0.5, 0.8, 0.3, kind, normalize, balance, 3)
     for got, want in ((st.A, A), (st.B, B), (st.C, C)):
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-12 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "indicator"])
+def test_default_bandwidths_against_brute_force(kind):
+    """h2 defaults to h1 and h3 to h1^((m+1)/m) (gaussian action) or h1 (else); m = 3."""
+    s, a, s2, a2 = _data(n=10)
+    kde = ConditionalKDE(0.4, action_kernel=kind, backend="dense").fit(s, a, s2, a2, 3)
+    h3 = 0.4 ** (4 / 3) if kind == "gaussian" else 0.4
+    assert (kde.h1_, kde.h2_) == (0.4, 0.4) and kde.h3_ == pytest.approx(h3, rel=1e-12)
+    st = kde.balance_statistics("all_actions")
+    A, B, C = brute_force(s, a, s2, a2, 0.4, 0.4, h3, kind, True, "all_actions", 3)
+    np.testing.assert_allclose(st.A, A, rtol=1e-6)
+    np.testing.assert_allclose(st.B, B, rtol=1e-6)
+    np.testing.assert_allclose(st.C, C, rtol=1e-6)
+
+
+def test_default_h3_by_hand():
+    assert default_h3(0.01, 4, "gaussian") == pytest.approx(0.01**1.25, rel=1e-12)
+    assert default_h3(0.25, 1, "gaussian") == pytest.approx(0.0625, rel=1e-12)
+    assert default_h3(0.01, 4, "indicator") == 0.01
+    assert default_h3(0.01, 4, "aitchison_aitken") == 0.01
+
+
+def _separated(n=12, d=2, c=2, seed=0):
+    """Next states 10 apart from each other (far beyond any kernel's reach at h <= 0.05), so
+    every kernel sum over data tuples l keeps only l = j."""
+    rng = np.random.default_rng(seed)
+    s2 = 10.0 * np.arange(n)[:, None] * np.ones((1, d)) + 0.01 * rng.normal(size=(n, d))
+    s = rng.normal(size=(n, d))
+    return s, rng.integers(c, size=n), s2, rng.integers(c, size=n)
+
+
+@pytest.mark.parametrize("backend", ["dense", "neighbors"])
+def test_pi_star_of_the_literal_reading_is_one_over_root_two_pi(backend):
+    """The algebra (ckil-notes): with the action as a Gaussian coordinate, constants kept and
+    h3 = h1^((m+1)/m), K1 / K3 = (2 pi)^(-1/2) at a data point whose only kernel neighbour is
+    itself, so P_ji = (2 pi)^(-1/2) T_ji for every i and A_j / B_j = 0.39894..."""
+    s, a, s2, a2 = _separated()
+    for h1 in (0.05, 0.01):
+        kde = ConditionalKDE(h1, action_kernel="gaussian", backend=backend).fit(s, a, s2, a2, 2)
+        ps = kde.balance_statistics("observed").pi_star
+        np.testing.assert_allclose(ps, 1 / math.sqrt(2 * math.pi), rtol=1e-7)
+    # Without the constants the ratio is one (h3 = h1 cancels it)...
+    kde = ConditionalKDE(0.05, action_kernel="gaussian", normalize=False, h3=0.05).fit(
+        s, a, s2, a2, 2
+    )
+    np.testing.assert_allclose(kde.balance_statistics("observed").pi_star, 1.0, rtol=1e-9)
+    # ... and with the indicator kernel pi* is the data's own next action: one-hot.
+    kde = ConditionalKDE(0.05, action_kernel="indicator", backend=backend).fit(s, a, s2, a2, 2)
+    ps = kde.balance_statistics("all_actions").pi_star.reshape(-1, 2)
+    np.testing.assert_allclose(ps, np.eye(2)[a2], atol=1e-12)
 
 
 def test_truncated_neighbors_close_to_dense_at_stated_tolerance():
