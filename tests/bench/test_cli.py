@@ -90,13 +90,17 @@ def test_tiny_sweep_covers_every_report_section(bench_env, capsys):
 
     assert main(["report", "t.jsonl", "--out", "rep", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert set(res["figures"]) == {
+    figures = set(res["figures"])
+    stats_figures = {f for f in figures if f.startswith("stats_")}
+    assert figures - stats_figures == {
         "figure1_cartpole.png",
         "figure1_sub2_cartpole.png",
         "figure2_mountaincar.png",
         "table2_lunarlander_start_shift.png",
         "ablation_lr_cartpole.png",
     }
+    assert {"stats_t_figure1_aggregate.png", "stats_t_figure1_profiles.png"} <= stats_figures
+    assert all(Path("rep", f).stat().st_size > 5_000 for f in stats_figures)
     md = Path("rep/report.md").read_text()
     for section in (
         "## Figure 1 style",
@@ -104,6 +108,8 @@ def test_tiny_sweep_covers_every_report_section(bench_env, capsys):
         "## Table 2",
         "## Ablations",
         "## Versions",
+        "## Statistics",
+        "## Explain the paper",
     ):
         assert section in md
     assert "| bc lr=0.001 | 1 |" in md and "| bc lr=0.01 | 1 |" in md

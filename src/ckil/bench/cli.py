@@ -59,7 +59,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     from ckil.bench.report import write_report
 
     out = args.out or "bench-report"
-    res = write_report(args.results, out)
+    res = write_report(
+        args.results,
+        out,
+        explain_with=tuple(args.explain_with or ()),
+        bootstrap_seed=args.bootstrap_seed,
+    )
     if args.json:
         print(json.dumps(res))
     else:
@@ -106,5 +111,18 @@ def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
     )
     r.add_argument("results", help="results file written by ckil bench")
     r.add_argument("--out", default=None, help="output folder (default bench-report)")
+    r.add_argument(
+        "--explain-with",
+        action="append",
+        metavar="RESULTS",
+        help="another results file whose configurations the explain-the-paper table also "
+        "searches (repeatable)",
+    )
+    r.add_argument(
+        "--bootstrap-seed",
+        type=int,
+        default=0,
+        help="seed of the statistics section's bootstrap generator (default 0)",
+    )
     common(r)
     r.set_defaults(func=cmd_report)

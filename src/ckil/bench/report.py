@@ -215,8 +215,21 @@ def _describe_group(rs: list[dict[str, Any]]) -> str:
     return f"{data}; pool: {pool['size']} episodes of expert `{pool['expert']}`{eps}; variant `{r['variant']}`"
 
 
-def write_report(results: str | Path, out: str | Path) -> dict[str, Any]:
-    """Write figures and ``report.md`` into ``out``; return what was written."""
+def write_report(
+    results: str | Path,
+    out: str | Path,
+    explain_with: tuple[str | Path, ...] = (),
+    bootstrap_seed: int = 0,
+    bootstrap_reps: int = 2000,
+) -> dict[str, Any]:
+    """Write figures and ``report.md`` into ``out``; return what was written.
+
+    ``explain_with``: more results files whose configurations the "explain the paper"
+    table searches as well; ``bootstrap_seed`` seeds the statistics section's generator."""
+    if bootstrap_seed < 0 or bootstrap_reps < 1:
+        raise CkilError(
+            f"bootstrap seed must be >= 0 and resamples >= 1, got {bootstrap_seed} and {bootstrap_reps}"
+        )
     rows = read_rows(results)
     all_runs = [r for r in rows if r["type"] == "run"]
     if not all_runs:
@@ -309,6 +322,11 @@ def write_report(results: str | Path, out: str | Path) -> dict[str, Any]:
             *headline,
             "",
         ]
+    stats_md, stats_figs, explain_md = _statistics(
+        rows, latest, results, out, explain_with, bootstrap_seed, bootstrap_reps
+    )
+    md += [stats_md, "", explain_md, ""]
+    figures += stats_figs
     if fig1:
         md += ["## Figure 1 style: mean return against τ", "", *fig1]
     if fig2:
@@ -354,6 +372,34 @@ def write_report(results: str | Path, out: str | Path) -> dict[str, Any]:
         "n_failed": len(failed),
         "replaced_rows": replaced,
     }
+
+
+def _statistics(
+    rows: list[dict[str, Any]],
+    latest: list[dict[str, Any]],
+    results: str | Path,
+    out: Path,
+    explain_with: tuple[str | Path, ...],
+    seed: int,
+    reps: int,
+) -> tuple[str, list[str], str]:
+    """The statistics section and the explain-the-paper table (``ckil.bench.stats_report``)."""
+    from ckil.bench.stats_report import explain_section, load_result_rows, run_scores, stats_section
+
+    refs = [r for r in rows if r["type"] == "reference"]
+    source = Path(results).stem
+    md, figs = stats_section(
+        [*refs, *latest], out, np.random.default_rng(seed), reps=reps, source=source
+    )
+    md += f"\n\nBootstrap generator: `numpy.random.default_rng({seed})`.\n"
+    runs = run_scores([*refs, *latest], source)
+    for extra in explain_with:
+        other = load_result_rows(extra)
+        other_latest, _ = _latest([r for r in other if r["type"] == "run"])
+        runs += run_scores(
+            [*(r for r in other if r["type"] == "reference"), *other_latest], Path(extra).stem
+        )
+    return md, figs, explain_section(runs)
 
 
 def _fig_name(kind: str, name: str) -> str:

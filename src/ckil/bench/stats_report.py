@@ -117,7 +117,9 @@ def _study_rows(path: Path) -> list[dict[str, Any]]:
             {
                 "type": "run",
                 "status": "ok",
-                "experiment": "ckil_study",
+                # one experiment per data set-up, as a bench profile names them
+                "experiment": "ckil_study"
+                + ("" if int(r["stride"]) == 1 else f"_every{int(r['stride'])}"),
                 "config_name": path.stem,
                 "env_id": r["env"],
                 "variant": "normal",
@@ -658,7 +660,7 @@ def stats_section(
             p3 = f"stats_{g.name}_poi.png"
             _plot_poi(g, poi, out / p3)
             figures.append(p3)
-            md += [f"![{p3}]({p3})", "", *_poi_table(g, poi), ""]
+            md += [f"![{p3}]({p3})", "", *_poi_table(g, poi), "", *_verdict(poi), ""]
         paired = _paired(g, rng, reps)
         if paired:
             md += [*_paired_table(paired), ""]
@@ -754,6 +756,32 @@ def _poi_table(g: _Group, poi: dict[Any, Any]) -> list[str]:
             f"| {tau} | {x} | {y} | {est.fmt()} | {len(envs)} | {_fmt(pv)} | "
             f"{'complete' if done else '**incomplete**'} |"
         )
+    return lines
+
+
+def _verdict(poi: dict[Any, Any]) -> list[str]:
+    """At a glance: at which τ the 95% CI of P(X > Y) lies above or below one half."""
+    by: dict[tuple[str, str], dict[str, list[int]]] = defaultdict(
+        lambda: {"better": [], "worse": [], "open": []}
+    )
+    for (tau, x, y), (est, _, _) in sorted(poi.items()):
+        kind = "better" if est.lo > 0.5 else "worse" if est.hi < 0.5 else "open"
+        by[(x, y)][kind].append(tau)
+    lines = [
+        "Read at a glance (95% CI of P(X > Y) entirely above ½: X better; below: Y better):",
+        "",
+    ]
+    for (x, y), d in by.items():
+        part = [
+            f"{what} at τ = {', '.join(map(str, d[k]))}"
+            for k, what in (
+                ("better", f"`{x}` better"),
+                ("worse", f"`{y}` better"),
+                ("open", "no decision"),
+            )
+            if d[k]
+        ]
+        lines.append(f"- `{x}` against `{y}`: " + "; ".join(part) + ".")
     return lines
 
 
