@@ -308,7 +308,9 @@ def write_report(
             else:
                 sect += [*_plain_table(agg), ""]
 
-    md += ["# ckil benchmark report", ""]
+    from ckil.bench.stats_report import completeness_note
+
+    md += ["# ckil benchmark report", "", completeness_note(latest, Path(results).stem), ""]
     md += _protocol(rows, ok, latest, failed, replaced, sweeps, results)
     if headline:
         md += [

@@ -52,6 +52,7 @@ __all__ = [
     "PROTOCOL_REPEATS",
     "ExplainRow",
     "RunScore",
+    "completeness_note",
     "explain_paper",
     "explain_section",
     "load_result_rows",
@@ -665,6 +666,11 @@ def stats_section(
         if paired:
             md += [*_paired_table(paired), ""]
     return "\n".join(md), figures
+
+
+def completeness_note(rows: Sequence[dict[str, Any]], source: str = "results") -> str:
+    """One paragraph: whether every cell has the protocol's repeats and episodes."""
+    return "\n".join(_completeness(run_scores(rows, source)))
 
 
 def _completeness(runs: Sequence[RunScore]) -> list[str]:
