@@ -1,35 +1,56 @@
-"""The Ray runner on a local Ray instance (slow to start: excluded from the default suite)."""
+"""The Ray runner on a local Ray instance with 2 CPUs gives the process pool's rows."""
 
+from pathlib import Path
+
+import numpy as np
 import pytest
+import ray  # part of the dev extra: CI runs this test, it is never skipped there
 
-ray = pytest.importorskip("ray")
+from ckil.bench import parse_config, read_rows, run_sweep
+from ckil.policies import load_policy
+
+SWEEP = {
+    "name": "ray4",
+    "seed": 0,
+    "repeats": 2,
+    "taus": [1, 2],
+    "eval_episodes": 3,
+    "eval_n_envs": 3,
+    "algorithms": [{"algo": "bc", "overrides": {"steps": 30, "log_every": 10}}],
+    "pool": {"expert": "heuristic", "size": 4},
+    "experiments": [{"name": "figure1", "envs": ["CartPole-v1"]}],
+}
+# Fields that describe how and where a run was executed, not what it computed.
+EXECUTION = {"finished_at", "run_wall_s", "train_wall_s", "eval_wall_s", "pid", "policy_path"}
+
+
+def _runs(path):
+    rows = [r for r in read_rows(path) if r["type"] == "run"]
+    return sorted(
+        ({k: v for k, v in r.items() if k not in EXECUTION} for r in rows),
+        key=lambda r: r["run_id"],
+    )
 
 
 @pytest.mark.ray
-@pytest.mark.slow
-def test_quick_profile_on_local_ray(bench_env, capsys):
-    from ckil.bench.store import read_rows
-    from ckil.cli import main
-
-    assert (
-        main(
-            [
-                "bench",
-                "--profile",
-                "quick",
-                "--ray",
-                "--workers",
-                "2",
-                "--results",
-                "q.jsonl",
-                "--no-progress",
-            ]
+def test_ray_rows_equal_process_pool_rows(bench_env):
+    cfg = parse_config(SWEEP)
+    local = run_sweep(cfg, "p.jsonl", workers=2, progress=False, log=lambda m: None)
+    assert local["runner"] == "processes" and local["runs_done"] == 4
+    assert not ray.is_initialized()
+    res = run_sweep(cfg, "r.jsonl", workers=2, ray=True, progress=False, log=lambda m: None)
+    assert not ray.is_initialized()  # the local instance it started is shut down again
+    assert res["runner"] == "ray" and res["runs_done"] == 4 and res["runs_failed"] == 0
+    rows = [r for r in read_rows("r.jsonl") if r["type"] == "run"]
+    assert all(r["status"] == "ok" and r["torch_threads"] == 1 for r in rows)
+    assert [r["runner"] for r in read_rows("r.jsonl") if r["type"] == "sweep"] == ["ray"]
+    want, got = _runs("p.jsonl"), _runs("r.jsonl")
+    assert len(want) == 4 and {r["tau"] for r in want} == {1, 2}
+    assert got == want
+    # and the saved policies are the same networks
+    probe = np.random.default_rng(0).normal(size=(50, 4))
+    for p, r in zip(*(sorted(Path(".").glob(f"{s}.policies/*.safetensors")) for s in "pr")):
+        assert p.name == r.name
+        np.testing.assert_array_equal(
+            load_policy(p).action_probabilities(probe), load_policy(r).action_probabilities(probe)
         )
-        == 0
-    )
-    out = capsys.readouterr().out
-    assert "4 runs done (0 failed)" in out and "[ray," in out
-    rows = read_rows("q.jsonl")
-    runs = [r for r in rows if r["type"] == "run"]
-    assert len(runs) == 4 and all(r["status"] == "ok" and r["torch_threads"] == 1 for r in runs)
-    assert [r["runner"] for r in rows if r["type"] == "sweep"] == ["ray"]

@@ -124,7 +124,7 @@ def _random_states(n, dim, seed=0):
 
 @pytest.mark.parametrize("algo", ["dqn", "ppo", "a2c"])
 def test_conversion_reproduces_sb3_actions(algo):
-    sb3 = pytest.importorskip("stable_baselines3")
+    import stable_baselines3 as sb3
     import torch
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
@@ -161,7 +161,7 @@ def test_conversion_reproduces_sb3_actions(algo):
 
 
 def test_train_resumes_from_checkpoint(tmp_path):
-    pytest.importorskip("stable_baselines3")
+
     from ckil.experts.zoo_train import load_checkpoint, train_expert
 
     logs: list[str] = []
