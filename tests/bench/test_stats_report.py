@@ -239,3 +239,22 @@ def test_study_rows_are_read_and_paired(tmp_path):
 
     with pytest.raises(FormatError, match="line 1"):
         sr.load_result_rows(path)
+
+
+def test_start_shift_group_is_drawn_beside_the_papers_table2(tmp_path):
+    env = "LunarLander-v3"
+    rows = [ref(env, *paper.LEVELS[env], variant="start_shift")]
+    for k in range(3):
+        for label, ret in (("ckil", 10.0 * k), ("iq_learn", 5.0 * k), ("bc", -50.0)):
+            r = run(env, 1, label, k, ret)
+            r["variant"], r["experiment"] = "start_shift", "table2"
+            rows.append(r)
+    md, figs = sr.stats_section(rows, tmp_path, np.random.default_rng(0), reps=100)
+    ex, rd = paper.LEVELS[env]
+    want = (paper.TABLE2["CKIL"][1][0] - rd) / (ex - rd)
+    line = next(ln for ln in md.splitlines() if ln.startswith("| 1 | ckil |"))
+    assert f"| {want:.2f} (CKIL) |" in line
+    line = next(ln for ln in md.splitlines() if ln.startswith("| 1 | ckil | iq_learn |"))
+    # paper: CKIL -0.81 against IQ-Learn 5.12 on the one task: P = 0
+    assert line.split("|")[6].strip() == "0.00"
+    assert "stats_results_table2_start_shift_poi.png" in figs

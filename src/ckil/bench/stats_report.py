@@ -19,7 +19,9 @@ Choices where the spec is silent
   environments of those means (what IQM and mean both reduce to with one value per task);
   its "profile" is the fraction of environments whose mean exceeds the threshold; its
   "probability of improvement" is the fraction of environments where CKIL's mean is above
-  the baseline's (ties one half). They are drawn as hollow markers / dashed lines.
+  the baseline's (ties one half). They are drawn as hollow markers / dashed lines. For the
+  LunarLander start shift the paper's values are its Table 2 means, normalised with its
+  Figure 1 levels (Table 2 states none).
 * A cell (environment, τ, method) with fewer than ``PROTOCOL_REPEATS`` finished repeats or
   fewer than ``PROTOCOL_EPISODES`` evaluation episodes is marked incomplete, never hidden.
   Failed runs carry no score; they are counted and make their cell incomplete.
@@ -253,9 +255,20 @@ def _is_ckil(algorithm: str) -> bool:
     return algorithm.startswith("ckil")
 
 
-def _paper_norm(env: str, col: str, tau: int) -> float | None:
-    v = paper.FIGURE1.get(env, {}).get(col, {}).get(tau)
-    if v is None:
+def _paper_value(variant: str, env: str, col: str, tau: int) -> float | None:
+    """The paper's mean return: Figure 1 (normal variant) or Table 2 (LunarLander start
+    shift), or None where the paper has no number."""
+    if variant == "normal":
+        return paper.FIGURE1.get(env, {}).get(col, {}).get(tau)
+    if variant == "start_shift" and env == "LunarLander-v3":
+        t2 = paper.TABLE2.get(col, {}).get(tau)
+        return None if t2 is None else t2[0]
+    return None
+
+
+def _paper_norm(variant: str, env: str, col: str, tau: int) -> float | None:
+    v = _paper_value(variant, env, col, tau)
+    if v is None or env not in paper.LEVELS:
         return None
     expert, random = paper.LEVELS[env]
     return (v - random) / (expert - random)
@@ -295,6 +308,7 @@ class _Group:
 
     name: str
     title: str
+    variant: str
     envs: list[str]
     labels: list[str]
     algo_of: dict[str, str]
@@ -348,11 +362,13 @@ def _groups(runs: Sequence[RunScore]) -> list[_Group]:
         g = _Group(
             name=name,
             title=f"{exp} · {variant} · {data} data",
+            variant=variant,
             envs=envs,
             labels=labels,
             algo_of=algo_of,
             taus=sorted({r.tau for r in rs}),
-            paper_overlay=variant == "normal" and all(e in paper.FIGURE1 for e in envs),
+            paper_overlay=(variant == "normal" and all(e in paper.FIGURE1 for e in envs))
+            or (variant == "start_shift" and envs == ["LunarLander-v3"]),
         )
         for r in rs:
             g.cells.setdefault((r.env_id, r.tau, r.label), []).append(r)
@@ -386,14 +402,14 @@ def _aggregates(
     return out
 
 
-def _paper_norms(envs: Sequence[str], col: str, tau: int) -> list[float] | None:
+def _paper_norms(g: _Group, envs: Sequence[str], col: str, tau: int) -> list[float] | None:
     """The paper's normalised values on ``envs``, or None if one is missing."""
-    vals = [_paper_norm(e, col, tau) for e in envs]
+    vals = [_paper_norm(g.variant, e, col, tau) for e in envs]
     return [v for v in vals if v is not None] if vals and None not in vals else None
 
 
-def _paper_aggregate(envs: Sequence[str], col: str, tau: int) -> float | None:
-    vals = _paper_norms(envs, col, tau)
+def _paper_aggregate(g: _Group, envs: Sequence[str], col: str, tau: int) -> float | None:
+    vals = _paper_norms(g, envs, col, tau)
     return None if vals is None else float(np.mean(vals))
 
 
@@ -418,7 +434,7 @@ def _plot_aggregate(g: _Group, agg: dict[Any, Any], path: Path) -> None:
             if col and col not in drawn:
                 drawn.add(col)
                 envs = sorted({e for tau in x for e in agg[(int(tau), lb)][2]})
-                pv = [_paper_aggregate(envs, col, int(tau)) for tau in x]
+                pv = [_paper_aggregate(g, envs, col, int(tau)) for tau in x]
                 px = [t for t, v in zip(x, pv) if v is not None]
                 py = [v for v in pv if v is not None]
                 if py:
@@ -478,7 +494,7 @@ def _plot_profiles(g: _Group, rng: np.random.Generator, reps: int, path: Path) -
             if col and col not in drawn:
                 drawn.add(col)
                 envs = g.envs_with(tau, lb)
-                pv = _paper_norms(envs, col, tau)
+                pv = _paper_norms(g, envs, col, tau)
                 if pv is not None:
                     pp = np.mean(np.array(pv)[None, :] > thr[:, None], axis=1)
                     ax.step(
@@ -530,7 +546,7 @@ def _poi(
             pv = None
             cx, cy = pcols.get(x), pcols.get(y)
             if cx and cy:
-                px, py = _paper_norms(envs, cx, tau), _paper_norms(envs, cy, tau)
+                px, py = _paper_norms(g, envs, cx, tau), _paper_norms(g, envs, cy, tau)
                 if px is not None and py is not None:
                     pv = float(np.mean([(a > b) + 0.5 * (a == b) for a, b in zip(px, py)]))
             out[(tau, x, y)] = (est, envs, pv)
@@ -596,8 +612,8 @@ def _paired(
                 pd = None
                 cx, cb = pcols.get(lb), pcols.get(bc)
                 if cx and cb:
-                    vx = paper.FIGURE1[env][cx].get(tau)
-                    vb = paper.FIGURE1[env][cb].get(tau)
+                    vx = _paper_value(g.variant, env, cx, tau)
+                    vb = _paper_value(g.variant, env, cb, tau)
                     pd = None if vx is None or vb is None else vx - vb
                 status = _status(
                     len(pairs),
@@ -739,7 +755,7 @@ def _aggregate_table(g: _Group, agg: dict[Any, Any]) -> list[str]:
             i, m, envs = agg[(tau, lb)]
             n = [len(g.scores(e, tau, lb)) for e in envs]
             col = pcols.get(lb)
-            pv = _paper_aggregate(envs, col, tau) if col else None
+            pv = _paper_aggregate(g, envs, col, tau) if col else None
             missing = [e for e in g.envs if e not in envs]
             status = "complete" if g.complete(tau, lb, envs) and not missing else "**incomplete**"
             if missing:
@@ -797,7 +813,7 @@ def _paired_table(paired: Sequence[tuple[Any, ...]]) -> list[str]:
         f"Paired difference of mean return against `{bc}` per cell (runs trained on the same "
         "drawn data; return units).",
         "",
-        f"| environment | τ | method | method − {bc} [95% CI] | pairs | paper (CKIL − BC etc.) | cell |",
+        f"| environment | τ | method | method − {bc} [95% CI] | pairs | paper: method − {bc} | cell |",
         "|---|---|---|---|---|---|---|",
     ]
     for env, tau, lb, _, est, n, unpaired, status, pd in paired:
