@@ -51,7 +51,7 @@ def run(
         "status": status,
         "pool": pool,
         "subsample": {"stride": stride, "offset": 0},
-        "seeds": {"data": 1000 + repeat if data_seed is None else data_seed},
+        "seeds": {"data": 1000 + repeat if data_seed is None else data_seed, "eval": 10000},
         "episodes": [repeat, repeat + 7],
         "algo_config": cfg if cfg is not None else {"steps": 100},
         "eval": {"mean": ret, "n_episodes": episodes},
@@ -258,3 +258,28 @@ def test_start_shift_group_is_drawn_beside_the_papers_table2(tmp_path):
     # paper: CKIL -0.81 against IQ-Learn 5.12 on the one task: P = 0
     assert line.split("|")[6].strip() == "0.00"
     assert "stats_results_table2_start_shift_poi.png" in figs
+
+
+def test_report_cli_statistics_options(tmp_path, capsys):
+    from ckil.bench.store import ResultsStore
+    from ckil.cli import main
+
+    store = ResultsStore(tmp_path / "r.jsonl")
+    store.open()
+    rows = _full_rows(n_rep=2, episodes=20)
+    for i, r in enumerate(rows):
+        r = dict(r, run_id=f"id{i}", config_name="t", config_hash="h")
+        if r["type"] == "run":
+            r["eval"] = dict(r["eval"], returns=[r["eval"]["mean"]] * 20)
+            r.update(preset=None, overrides={}, ablation=None, train_wall_s=1.0, metrics={})
+        store.append(r)
+    out = tmp_path / "rep"
+    assert main(["report", str(store.path), "--out", str(out), "--bootstrap-seed", "3"]) == 0
+    md = (out / "report.md").read_text()
+    assert "numpy.random.default_rng(3)" in md and "## Explain the paper" in md
+    assert main(["report", str(store.path), "--out", str(out), "--bootstrap-seed", "-1"]) == 2
+    assert "bootstrap seed must be >= 0" in capsys.readouterr().err
+    missing = tmp_path / "nope.jsonl"
+    assert main(["report", str(store.path), "--out", str(out), "--explain-with", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "nope.jsonl" in err
