@@ -283,3 +283,19 @@ def test_report_cli_statistics_options(tmp_path, capsys):
     assert main(["report", str(store.path), "--out", str(out), "--explain-with", str(missing)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "nope.jsonl" in err
+
+
+def test_explain_paper_covers_table2_rows():
+    env = "LunarLander-v3"
+    rows = []
+    for tau, (mean, _) in paper.TABLE2["IQ-Learn"].items():
+        r = run(env, tau, "iq_learn", 0, mean - 7.0)
+        r["variant"] = "start_shift"
+        rows.append(r)
+        rows.append(run(env, tau, "iq_learn", 0, 0.0))  # the normal variant: not Table 2
+    closest, _ = sr.explain_paper(sr.run_scores(rows))
+    by = {(r.env_id, r.method): r for r in closest}
+    t2 = by[(env, "IQ-Learn (start shift, Table 2)")]
+    assert t2.max_abs == pytest.approx(7.0) and t2.taus == (1, 3, 7, 10, 15)
+    assert by[(env, "CKIL (start shift, Table 2)")].config is None
+    assert by[(env, "IQ-Learn")].max_abs == pytest.approx(250.0)  # Figure 1 at tau = 3, 10

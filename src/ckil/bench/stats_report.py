@@ -843,23 +843,33 @@ class ExplainRow:
         return self.min_repeats >= PROTOCOL_REPEATS and self.min_episodes >= PROTOCOL_EPISODES
 
 
+def _paper_rows() -> list[tuple[str, str, str, dict[int, float]]]:
+    """Every method row of the paper as (variant, env, column, tau -> mean return): its
+    Figure 1 curves and its Table 2 (LunarLander start shift) columns."""
+    out = [
+        ("normal", env, col, dict(pts))
+        for env, cols in paper.FIGURE1.items()
+        for col, pts in cols.items()
+    ]
+    out += [
+        ("start_shift", "LunarLander-v3", col, {t: v[0] for t, v in pts.items()})
+        for col, pts in paper.TABLE2.items()
+    ]
+    return out
+
+
 def _config_curves(
     runs: Iterable[RunScore], experts: Sequence[str]
-) -> dict[tuple[str, str, str], dict[int, tuple[float, int, int]]]:
-    """(env, paper column, config) -> tau -> (mean return over repeats, repeats, min episodes)."""
-    acc: dict[tuple[str, str, str], dict[int, list[RunScore]]] = defaultdict(
+) -> dict[tuple[str, str, str, str], dict[int, tuple[float, int, int]]]:
+    """(variant, env, paper column, config) -> tau -> (mean return over repeats, repeats,
+    min episodes)."""
+    acc: dict[tuple[str, str, str, str], dict[int, list[RunScore]]] = defaultdict(
         lambda: defaultdict(list)
     )
     for r in runs:
         col = paper.paper_column(r.algorithm)
-        if (
-            r.ok
-            and r.variant == "normal"
-            and r.env_id in paper.FIGURE1
-            and col
-            and (r.expert in experts)
-        ):
-            acc[(r.env_id, col, r.config)][r.tau].append(r)
+        if r.ok and col and r.expert in experts:
+            acc[(r.variant, r.env_id, col, r.config)][r.tau].append(r)
     return {
         k: {
             tau: (float(np.mean([r.ret for r in rs])), len(rs), min(r.n_episodes for r in rs))
@@ -869,47 +879,52 @@ def _config_curves(
     }
 
 
+def _row_name(variant: str, col: str) -> str:
+    return col if variant == "normal" else f"{col} ({variant.replace('_', ' ')}, Table 2)"
+
+
 def explain_paper(
     runs: Sequence[RunScore], experts: Sequence[str] = ("zoo",)
 ) -> tuple[list[ExplainRow], list[ExplainRow]]:
-    """(closest, all): for every (environment, method) curve of the paper's Figure 1, the
-    configuration of ours with the smallest max |ours − paper| over the τ both have (ties:
-    more τ compared), and every candidate sorted the same way. Only runs on data of the
+    """(closest, all): for every (environment, method) row of the paper's Figure 1 and
+    Table 2, the configuration of ours with the smallest max |ours − paper| over the τ both
+    have (ties: more τ compared), and every candidate sorted the same way. Only runs on data of the
     given pool ``experts`` are candidates (the paper's data came from RL-Zoo agents,
     ckil's ``zoo`` experts)."""
     curves = _config_curves(runs, experts)
     closest: list[ExplainRow] = []
     every: list[ExplainRow] = []
-    for env, cols in paper.FIGURE1.items():
-        for col, pts in cols.items():
-            cands = []
-            for (e, c, cfg), ours in curves.items():
-                if e != env or c != col:
-                    continue
-                taus = tuple(t for t in sorted(ours) if t in pts)
-                if not taus:
-                    continue
-                diffs = tuple(ours[t][0] - pts[t] for t in taus)
-                cands.append(
-                    ExplainRow(
-                        env,
-                        col,
-                        cfg,
-                        taus,
-                        diffs,
-                        float(max(abs(d) for d in diffs)),
-                        min(ours[t][1] for t in taus),
-                        min(ours[t][2] for t in taus),
-                        0,
-                    )
+    for variant, env, col, pts in _paper_rows():
+        cands = []
+        for (v, e, c, cfg), ours in curves.items():
+            if (v, e, c) != (variant, env, col):
+                continue
+            taus = tuple(t for t in sorted(ours) if t in pts)
+            if not taus:
+                continue
+            diffs = tuple(ours[t][0] - pts[t] for t in taus)
+            cands.append(
+                ExplainRow(
+                    env,
+                    _row_name(variant, col),
+                    cfg,
+                    taus,
+                    diffs,
+                    float(max(abs(d) for d in diffs)),
+                    min(ours[t][1] for t in taus),
+                    min(ours[t][2] for t in taus),
+                    0,
                 )
-            cands.sort(key=lambda r: (r.max_abs, -len(r.taus), r.config or ""))
-            n = len(cands)
-            cands = [dataclasses.replace(r, candidates=n) for r in cands]
-            every += cands
-            closest.append(
-                cands[0] if cands else ExplainRow(env, col, None, (), (), math.nan, 0, 0, 0)
             )
+        cands.sort(key=lambda r: (r.max_abs, -len(r.taus), r.config or ""))
+        n = len(cands)
+        cands = [dataclasses.replace(r, candidates=n) for r in cands]
+        every += cands
+        closest.append(
+            cands[0]
+            if cands
+            else ExplainRow(env, _row_name(variant, col), None, (), (), math.nan, 0, 0, 0)
+        )
     return closest, every
 
 
@@ -922,12 +937,13 @@ def explain_section(
     md = [
         f"{heading} Explain the paper: which of our configurations each paper curve resembles",
         "",
-        "For every method's curve in the paper's Figure 1 (mean return against τ), the "
+        "For every method's row in the paper (its Figure 1 curves of mean return against τ, and "
+        "its Table 2 means on the LunarLander start shift), the "
         "configuration of ours (data: full or subsampled; inputs: normalised or raw; "
         "training budget; for CKIL, the reading) whose mean return over repeats is closest, "
-        "measured as the largest |ours − paper| over the τ both have. The paper's values are "
-        "read off its plots (±10 CartPole and LunarLander, ±5 Acrobot), so distances below "
-        "that are a match. Configurations compared with fewer τ are easier to match; the τ "
+        "measured as the largest |ours − paper| over the τ both have. The paper's Figure 1 "
+        "values are read off its plots (±10 CartPole and LunarLander, ±5 Acrobot), so "
+        "distances below that are a match; Table 2 is printed. Configurations compared with fewer τ are easier to match; the τ "
         f"column says which were compared. Results searched: {', '.join(sources)}; only runs "
         f"on data of the {', '.join(f'`{e}`' for e in experts)} expert pools (the paper's "
         "RL-Zoo experts) are candidates.",
