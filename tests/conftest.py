@@ -1,6 +1,9 @@
 import os
 
 os.environ.setdefault("CKIL_NO_PROGRESS", "1")
+# One intra-op thread per test process: the networks are tiny, and under pytest-xdist (or a
+# loaded machine) several threads per process only contend. Set before torch is imported.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 import pytest

@@ -2,7 +2,6 @@
 
 import math
 
-import numpy as np
 import pytest
 import torch
 from scipy.stats import norm
@@ -10,9 +9,7 @@ from scipy.stats import norm
 from ckil.algorithms import make_learner
 from ckil.algorithms.avril import avril_loss
 from ckil.errors import ConfigError, DataError, DivergenceError
-from ckil.evaluation import evaluate, random_return
 from ckil.experts import collect
-from ckil.policies import load_policy
 
 
 def test_avril_loss_matches_slow_formula():
@@ -49,27 +46,9 @@ def cartpole():
     return collect("CartPole-v1", "heuristic", 3, seed=0)
 
 
-def test_avril_beats_random_on_cartpole(cartpole):
-    fit = make_learner("avril", steps=1500).fit(cartpole)
-    assert fit.log.records and {"nll", "kl", "td_nll"} <= set(fit.log.records[-1])
-    assert fit.log.info["quadruples"] == 1500 - 3  # the last step of each episode is dropped
-    learned = evaluate(fit.policy, "CartPole-v1", 10)
-    assert learned.mean > random_return("CartPole-v1", 10).mean + 100
-
-
 def test_avril_divergence_is_reported(cartpole):
     with pytest.raises(DivergenceError, match="term '"):
         make_learner("avril", steps=50, lr=1e25).fit(cartpole)
-
-
-def test_avril_deterministic_and_save_load(cartpole, tmp_path):
-    p1 = make_learner("avril", steps=30, seed=3).fit(cartpole).policy
-    p2 = make_learner("avril", steps=30, seed=3).fit(cartpole).policy
-    obs = cartpole.episodes[0].observations[:50]
-    np.testing.assert_array_equal(p1.action_probabilities(obs), p2.action_probabilities(obs))
-    loaded = load_policy(p1.save(tmp_path / "avril.safetensors"))
-    assert loaded.algo == "avril"
-    np.testing.assert_allclose(loaded.action_probabilities(obs), p1.action_probabilities(obs))
 
 
 def test_avril_rejects_bad_config_and_data():

@@ -9,7 +9,6 @@ from ckil.algorithms import make_learner
 from ckil.algorithms.ckil import _TorchStats, balance_loss
 from ckil.data import Dataset, Episode, to_transitions
 from ckil.errors import CkilError, ConfigError, DataError
-from ckil.evaluation import evaluate, random_return
 from ckil.experts import collect
 
 
@@ -145,13 +144,6 @@ def test_entropy_term_pulls_towards_uniform(cartpole, weighting):
     if weighting == "normalized":  # the data do not make any policy near-uniform
         assert entropy(0.0) < 0.2
     assert entropy(ENTROPY_DOMINATES[weighting]) > 0.6  # ln 2 = 0.693 is uniform
-
-
-@pytest.mark.parametrize("mode", ["exact", "minibatch"])
-def test_learns_cartpole_from_one_trajectory(cartpole, mode):
-    fit = make_learner("ckil", mode=mode, steps=400, h1=0.001).fit(cartpole)
-    got = evaluate(fit.policy, "CartPole-v1", 10)
-    assert got.mean > random_return("CartPole-v1", 10).mean + 100
 
 
 def test_subsampled_transitions_and_neighbors_backend(cartpole):

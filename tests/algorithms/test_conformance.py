@@ -156,6 +156,76 @@ def test_bad_config_errors(name):
 
 
 @pytest.mark.parametrize("name", ALGOS)
+def test_every_declared_bound_and_choice_is_enforced(name):
+    """Exactly at and just past each declared bound, and outside each set of choices."""
+    checked = 0
+    for f in dataclasses.fields(get_learner_class(name).Config):
+        m, kind = f.metadata, type(f.default)
+        if kind not in (int, float) or isinstance(f.default, bool):
+            kind = None
+        if kind is not None and m.get("low") is not None:
+            lo = kind(m["low"])
+            bad = lo if m.get("low_open") else (lo - 1 if kind is int else lo - 1e-9)
+            with pytest.raises(ConfigError, match=f"option '{f.name}' must be >"):
+                make_learner(name, **{f.name: bad})
+            checked += 1
+        if kind is not None and m.get("high") is not None:
+            hi = kind(m["high"])
+            with pytest.raises(ConfigError, match=f"option '{f.name}' must be <="):
+                make_learner(name, **{f.name: hi + 1 if kind is int else hi + 1e-9})
+            checked += 1
+        if m.get("choices"):
+            with pytest.raises(ConfigError, match=f"option '{f.name}' must be one of"):
+                make_learner(name, **{f.name: "no-such-choice"})
+            checked += 1
+    assert checked >= 2
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="Learner.fit reassigns self.config to a validated copy (base.py); the training-engine "
+    "issue (11) makes fit leave it alone: remove this mark then",
+)
+def test_fit_does_not_reassign_the_config(tiny):
+    learner = make_learner("bc", **small_overrides("bc"))
+    cfg = learner.config
+    learner.fit(tiny)
+    assert learner.config is cfg
+
+
+@pytest.mark.parametrize("name", ALGOS)
+def test_fit_leaves_config_and_data_unchanged(name, tiny):
+    """scikit-learn's rule: fit neither reassigns nor mutates the config, nor writes into the
+    caller's arrays (also checked for a Transitions input)."""
+    import copy
+
+    learner = make_learner(name, **small_overrides(name))
+    cfg = learner.config
+    cfg_dict = copy.deepcopy(config_to_dict(cfg))
+    before = [
+        (ep.observations.copy(), ep.actions.copy(), ep.terminated, ep.truncated)
+        for ep in tiny.episodes
+    ]
+    learner.fit(tiny)
+    assert config_to_dict(learner.config) == cfg_dict
+    for ep, (o, a, te, tr) in zip(tiny.episodes, before):
+        np.testing.assert_array_equal(ep.observations, o)
+        np.testing.assert_array_equal(ep.actions, a)
+        assert (ep.terminated, ep.truncated) == (te, tr)
+    tr = to_transitions(tiny)
+    arrays = {
+        f.name: getattr(tr, f.name).copy()
+        for f in dataclasses.fields(tr)
+        if isinstance(getattr(tr, f.name), np.ndarray)
+    }
+    assert arrays, "Transitions holds no arrays?"
+    learner.fit(tr)
+    for k, v in arrays.items():
+        np.testing.assert_array_equal(getattr(tr, k), v, err_msg=k)
+    assert config_to_dict(learner.config) == cfg_dict
+
+
+@pytest.mark.parametrize("name", ALGOS)
 def test_config_is_json_serialisable(name):
     cls = get_learner_class(name)
     cfg = make_learner(name).config
@@ -165,3 +235,100 @@ def test_config_is_json_serialisable(name):
         make_learner(name, preset=preset)  # every preset is a valid config
     with pytest.raises(ConfigError, match="unknown option"):
         config_from_dict(cls.Config, {**d, "bogus": 1}, name)
+
+
+# ------------------------------------------------------------------------------ learning
+# Every learner must learn a task on which an untrained (or wrong) learner fails.
+#
+# Continuous learners: Acrobot-v1 from 3 demonstrations of the shipped A2C expert (a tanh MLP:
+# its action depends non-linearly on the state), and every demonstration ends in `terminated`
+# (the goal was reached), so the learners that bootstrap through s' see true terminal
+# states. Score: mean return over 10 evaluation episodes (seeds 10000..10009); expert -83.4,
+# uniformly random -500.
+#
+# Measured 2026-12-13 (tests commit of issue 14; load ~15 on 2 cores, 1 torch thread) with
+# the same data and evaluation:
+# * after ONE update, every learner scores -500 on seeds 0, 1 and 2, except CKIL at seed 1
+#   (-425.7): all 24 (learner, seed) pairs miss the pass mark of -200;
+# * with the budgets below (seeds 0, 1, 2): bc -82.0/-87.5/-81.0, ckil -80.7/-84.7/-81.4,
+#   rcal -82.0/-86.1/-81.0, iq_learn -78.1/-82.5/-73.7, avril -78.5/-78.9/-81.5,
+#   edm -78.6/-80.3/-79.6, valuedice -82.0/-166.2/-83.7, dsfn -111.4/-86.3/-500.0.
+# The pass mark -200 sits between the two. Seed 0 runs in the default suite, seeds 1 and 2
+# with -m slow. DSFN at this budget does not learn at seed 2: that case is a strict xfail
+# (it must keep failing until DSFN is fixed, and then the mark must go).
+# The budgets are test budgets, not defaults: IQ-Learn's, AVRIL's and ValueDICE's actor
+# learning rates are raised to 1e-3 so that ~1000 updates suffice.
+ACROBOT_PASS = -200.0
+LEARN_OVERRIDES: dict[str, dict[str, object]] = {
+    "bc": {"steps": 500},
+    "ckil": {"steps": 200},
+    "rcal": {"steps": 500},
+    "iq_learn": {"steps": 1000, "lr": 1e-3},
+    "avril": {"steps": 1000, "lr": 1e-3},
+    "edm": {"steps": 500, "sgld_steps": 10},
+    "valuedice": {"steps": 1000, "actor_lr": 1e-3},
+    "dsfn": {"rounds": 2, "pretrain_steps": 1000, "sf_steps": 300, "dqn_steps": 500},
+}
+# Tabular learners: MountainCar-v0 (the paper's 15 x 15 grid) from 10 demonstrations of the
+# epsilon = 0.05 heuristic expert, all ending in `terminated`. Measured: ckil_tabular -141.0
+# and bc_tabular -141.0 (500 steps), while the untrained uniform table (argmax = action 0
+# everywhere) scores -200.0, as does a uniformly random policy. Pass mark -180. The fit is
+# deterministic, so one seed says everything.
+MOUNTAINCAR_PASS = -180.0
+TABULAR = ("ckil_tabular", "bc_tabular")
+
+
+def test_every_learner_has_a_learning_test():
+    assert set(ALGOS) == set(LEARN_OVERRIDES) | set(TABULAR)
+
+
+@pytest.fixture(scope="module")
+def acrobot() -> Dataset:
+    from ckil.experts import collect
+
+    data = collect("Acrobot-v1", "zoo", 3, seed=0)
+    assert all(ep.terminated and not ep.truncated for ep in data)
+    return data
+
+
+KNOWN_FAILURES = {("dsfn", 2): "measured -500.0: DSFN at the test budget does not learn at seed 2"}
+LEARN_CASES = [
+    pytest.param(
+        name,
+        seed,
+        marks=[
+            *([pytest.mark.slow] if seed else []),
+            *(
+                [pytest.mark.xfail(strict=True, reason=KNOWN_FAILURES[(name, seed)])]
+                if (name, seed) in KNOWN_FAILURES
+                else []
+            ),
+        ],
+        id=f"{name}-{seed}",
+    )
+    for name in sorted(LEARN_OVERRIDES)
+    for seed in (0, 1, 2)
+]
+
+
+@pytest.mark.parametrize(("name", "seed"), LEARN_CASES)
+def test_learns_a_nonlinear_expert_with_terminal_states(name, seed, acrobot):
+    from ckil.evaluation import evaluate
+
+    pol = make_learner(name, seed=seed, **LEARN_OVERRIDES[name]).fit(acrobot).policy
+    ret = evaluate(pol, "Acrobot-v1", 10).mean
+    assert ret > ACROBOT_PASS, f"{name} seed {seed}: mean return {ret:.1f}"
+
+
+@pytest.mark.parametrize("name", TABULAR)
+def test_tabular_learns_mountaincar(name):
+    from ckil.evaluation import evaluate
+    from ckil.experts import collect
+    from ckil.policies import TabularPolicy
+
+    data = collect("MountainCar-v0", "heuristic", 10, seed=0, epsilon=0.05)
+    assert all(ep.terminated for ep in data)
+    pol = make_learner(name).fit(data).policy
+    assert evaluate(pol, "MountainCar-v0", 10).mean > MOUNTAINCAR_PASS
+    untrained = TabularPolicy(np.full_like(pol.table, 1 / 3), pol.discretizer)
+    assert evaluate(untrained, "MountainCar-v0", 10).mean <= MOUNTAINCAR_PASS

@@ -12,10 +12,8 @@ from ckil.algorithms.dsfn import (
     max_margin_weights,
     successor_td_loss,
 )
-from ckil.errors import ConfigError, DivergenceError
-from ckil.evaluation import evaluate, random_return
+from ckil.errors import DivergenceError
 from ckil.experts import collect
-from ckil.policies import load_policy
 
 TINY = {"rounds": 2, "pretrain_steps": 40, "sf_steps": 20, "dqn_steps": 20}
 
@@ -81,36 +79,6 @@ def cartpole():
     return collect("CartPole-v1", "heuristic", 3, seed=0)
 
 
-def test_dsfn_beats_random_on_cartpole(cartpole):
-    fit = make_learner("dsfn", rounds=2, pretrain_steps=1500, sf_steps=400, dqn_steps=2000).fit(
-        cartpole
-    )
-    info = fit.log.info
-    assert info["n_policies"] == len(info["rounds"]) == 2
-    assert len(info["feature_distance"]) == 3  # π_0 and two DQN policies
-    assert {"pretrain_ce", "pretrain_mse"} <= set(fit.log.records[0])
-    learned = evaluate(fit.policy, "CartPole-v1", 10)
-    assert learned.mean > random_return("CartPole-v1", 10).mean + 100
-
-
 def test_dsfn_divergence_is_reported(cartpole):
     with pytest.raises(DivergenceError, match="term '"):
         make_learner("dsfn", **{**TINY, "pretrain_lr": 1e25}).fit(cartpole)
-
-
-def test_dsfn_deterministic_and_save_load(cartpole, tmp_path):
-    for output in ("last", "closest"):
-        p1 = make_learner("dsfn", **TINY, output=output, seed=2).fit(cartpole).policy
-        p2 = make_learner("dsfn", **TINY, output=output, seed=2).fit(cartpole).policy
-        obs = cartpole.episodes[0].observations[:50]
-        np.testing.assert_array_equal(p1.scores(obs), p2.scores(obs))
-    loaded = load_policy(p1.save(tmp_path / "dsfn.safetensors"))
-    assert loaded.algo == "dsfn"
-    np.testing.assert_allclose(loaded.scores(obs), p1.scores(obs), rtol=1e-6)
-
-
-def test_dsfn_rejects_bad_config():
-    with pytest.raises(ConfigError, match="output"):
-        make_learner("dsfn", output="mixture")
-    with pytest.raises(ConfigError, match="rounds"):
-        make_learner("dsfn", rounds=0)

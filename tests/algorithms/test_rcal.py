@@ -2,7 +2,6 @@
 
 import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -10,8 +9,7 @@ from ckil.algorithms import make_learner
 from ckil.algorithms.rcal import rcal_loss
 from ckil.cli import main
 from ckil.data import save_dataset
-from ckil.errors import ConfigError, DivergenceError
-from ckil.evaluation import evaluate, random_return
+from ckil.errors import DivergenceError
 from ckil.experts import collect
 from ckil.policies import load_policy
 
@@ -69,37 +67,9 @@ def test_loss_matches_slow_formula(kind):
     assert got == pytest.approx(slow_rcal_loss(f, fn, a, d, 0.99, 0.01, kind), rel=1e-9)
 
 
-def test_beats_random_on_cartpole(cartpole):
-    fit = make_learner("rcal", steps=1500).fit(cartpole)
-    assert {"ce", "reward_abs"} <= set(fit.log.records[-1])
-    learned = evaluate(fit.policy, "CartPole-v1", 20)
-    assert learned.mean > random_return("CartPole-v1", 20).mean + 100
-
-
 def test_absurd_learning_rate_is_reported(cartpole):
     with pytest.raises(DivergenceError, match="logits"):
         make_learner("rcal", lr=1e4, steps=100).fit(cartpole)
-
-
-def test_deterministic_and_save_load(cartpole, tmp_path):
-    a = make_learner("rcal", steps=50, seed=3).fit(cartpole).policy
-    b = make_learner("rcal", steps=50, seed=3).fit(cartpole).policy
-    c = make_learner("rcal", steps=50, seed=4).fit(cartpole).policy
-    obs = cartpole.episodes[0].observations[:50]
-    assert np.array_equal(a.scores(obs), b.scores(obs))
-    assert not np.array_equal(a.scores(obs), c.scores(obs))
-    loaded = load_policy(a.save(tmp_path / "rcal.safetensors"))
-    assert loaded.algo == "rcal"
-    assert np.allclose(loaded.action_probabilities(obs), a.action_probabilities(obs))
-    assert np.array_equal(loaded.predict(obs), a.predict(obs))
-
-
-@pytest.mark.parametrize(
-    "bad", [{"next_value": "max"}, {"reward_reg": -1.0}, {"gamma": 2.0}, {"batch_size": 0}]
-)
-def test_rejects_bad_config(bad):
-    with pytest.raises(ConfigError):
-        make_learner("rcal", **bad)
 
 
 def test_cli_train(cartpole, tmp_path):

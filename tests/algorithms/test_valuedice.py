@@ -10,10 +10,8 @@ from torch import nn
 
 from ckil.algorithms import make_learner
 from ckil.algorithms.valuedice import orthogonal_regularization, valuedice_objective
-from ckil.errors import ConfigError, DivergenceError
-from ckil.evaluation import evaluate, random_return
+from ckil.errors import DivergenceError
 from ckil.experts import collect
-from ckil.policies import load_policy
 
 
 def test_valuedice_objective_matches_slow_formula():
@@ -48,13 +46,6 @@ def cartpole():
     return collect("CartPole-v1", "heuristic", 3, seed=0)
 
 
-def test_valuedice_beats_random_on_cartpole(cartpole):
-    fit = make_learner("valuedice", steps=1500).fit(cartpole)
-    assert {"J", "grad_penalty", "orth_reg"} <= set(fit.log.records[-1])
-    learned = evaluate(fit.policy, "CartPole-v1", 10)
-    assert learned.mean > random_return("CartPole-v1", 10).mean + 100
-
-
 def test_valuedice_adds_absorbing_transitions_for_true_terminals():
     ds = collect("Acrobot-v1", "heuristic", 2, seed=0)
     n_term = sum(ep.terminated for ep in ds.episodes)
@@ -69,20 +60,3 @@ def test_valuedice_adds_absorbing_transitions_for_true_terminals():
 def test_valuedice_divergence_is_reported(cartpole):
     with pytest.raises(DivergenceError, match="term '"):
         make_learner("valuedice", steps=50, nu_lr=1e25).fit(cartpole)
-
-
-def test_valuedice_deterministic_and_save_load(cartpole, tmp_path):
-    p1 = make_learner("valuedice", steps=20, seed=5).fit(cartpole).policy
-    p2 = make_learner("valuedice", steps=20, seed=5).fit(cartpole).policy
-    obs = cartpole.episodes[0].observations[:50]
-    np.testing.assert_array_equal(p1.action_probabilities(obs), p2.action_probabilities(obs))
-    loaded = load_policy(p1.save(tmp_path / "vd.safetensors"))
-    assert loaded.algo == "valuedice"
-    np.testing.assert_allclose(loaded.action_probabilities(obs), p1.action_probabilities(obs))
-
-
-def test_valuedice_rejects_bad_config():
-    with pytest.raises(ConfigError, match="grad_penalty_mode"):
-        make_learner("valuedice", grad_penalty_mode="replay")
-    with pytest.raises(ConfigError, match="gumbel_temperature"):
-        make_learner("valuedice", gumbel_temperature=0.0)
