@@ -332,3 +332,43 @@ def test_tabular_learns_mountaincar(name):
     assert evaluate(pol, "MountainCar-v0", 10).mean > MOUNTAINCAR_PASS
     untrained = TabularPolicy(np.full_like(pol.table, 1 / 3), pol.discretizer)
     assert evaluate(untrained, "MountainCar-v0", 10).mean <= MOUNTAINCAR_PASS
+
+
+# ----------------------------------------------------------------------- terminal states
+# A true terminal state has no future: nothing a learner computes may depend on the state it
+# ended in, while the state a time-limit end stopped at is an ordinary state to bootstrap
+# through. So, with the same arrays: moving the final observation of every episode leaves the
+# fit exactly unchanged when the episodes end in `terminated`, and changes it for the learners
+# that bootstrap through s' when they end in `truncated`.
+# DSFN's feature pre-training predicts s' from (s, a), by design also at a terminal step; its
+# next-state loss is switched off here (mse_weight = 0) so that only its TD targets read s'.
+# The tabular learners' "data" grid spans every observed state, the final one included (a
+# choice of the grid, not of the estimator); they run on the paper's fixed MountainCar grid.
+TERMINAL_OVERRIDES: dict[str, dict[str, object]] = {"dsfn": {"mse_weight": 0.0}}
+GRID_FROM_ALL_STATES = {"ckil_tabular", "bc_tabular"}
+BOOTSTRAPS = {"iq_learn", "rcal", "dsfn", "valuedice"}
+
+
+def _with_final_states_moved(data: Dataset, terminated: bool, moved: bool) -> Dataset:
+    eps = []
+    for ep in data.episodes:
+        obs = ep.observations.copy()
+        if moved:
+            obs[-1] = obs[0]  # a state of the data: bounding boxes and statistics keep their range
+        eps.append(Episode(obs, ep.actions, ep.rewards, terminated, not terminated))
+    return Dataset(tuple(eps), data.n_actions, env_id=data.env_id)
+
+
+@pytest.mark.parametrize("name", ALGOS)
+def test_the_state_after_a_terminal_step_is_never_used(name, tiny, probe):
+    kw = small_overrides(name, **TERMINAL_OVERRIDES.get(name, {}))
+
+    def probs(terminated, moved):
+        data = _with_final_states_moved(tiny, terminated, moved)
+        return make_learner(name, **kw).fit(data).policy.action_probabilities(probe)
+
+    if name in GRID_FROM_ALL_STATES:
+        pytest.skip("the data grid's bounding box includes the final states (see above)")
+    np.testing.assert_array_equal(probs(True, True), probs(True, False))
+    if name in BOOTSTRAPS:  # the control: the same move after a time-limit end does matter
+        assert not np.array_equal(probs(False, True), probs(False, False))

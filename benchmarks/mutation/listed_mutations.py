@@ -1,0 +1,135 @@
+"""Apply each mutation that issue 14 lists (and its close relatives) to a scratch copy of
+src/, run the tests that should catch it, and report which tests killed it.
+
+    nice -n 10 python benchmarks/mutation/listed_mutations.py [NAME ...]
+
+Each mutation is one exact text replacement; a replacement that no longer matches the source
+(the code moved) is reported as "stale", never as killed. Not part of the test suite.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+CONF = "tests/algorithms/test_conformance.py"
+
+# name: (file under src/ckil, old text, new text, tests to run)
+MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
+    "ckil_entropy_sign_sum": (
+        "algorithms/ckil.py",
+        "return quad.sum(), lam * plogp.sum()",
+        "return quad.sum(), -lam * plogp.sum()",
+        ["tests/algorithms/test_ckil.py", "tests/density"],
+    ),
+    "ckil_entropy_sign_mean": (
+        "algorithms/ckil.py",
+        "return quad.sum() / (quad.shape[0] * n_cond), lam * plogp.mean()",
+        "return quad.sum() / (quad.shape[0] * n_cond), -lam * plogp.mean()",
+        ["tests/algorithms/test_ckil.py", "tests/density"],
+    ),
+    "ckil_entropy_sign_normalized": (
+        "algorithms/ckil.py",
+        "return (w * quad).mean(), lam * plogp.mean()",
+        "return (w * quad).mean(), -lam * plogp.mean()",
+        ["tests/algorithms/test_ckil.py", "tests/density"],
+    ),
+    "iq_learn_no_terminal_mask": (
+        "algorithms/iq_learn.py",
+        "d = torch.as_tensor(data.terminated, dtype=torch.float32)",
+        "d = torch.zeros(len(data.terminated))",
+        [
+            CONF + "::test_the_state_after_a_terminal_step_is_never_used[iq_learn]",
+            CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[iq_learn-0]",
+        ],
+    ),
+    "iq_learn_reward_sign": (
+        "algorithms/iq_learn.py",
+        "softq_loss = -r_hat.mean()",
+        "softq_loss = r_hat.mean()",
+        [CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[iq_learn-0]"],
+    ),
+    "rcal_no_terminal_mask": (
+        "algorithms/rcal.py",
+        "d = torch.as_tensor(data.terminated, dtype=torch.float32)",
+        "d = torch.zeros(len(data.terminated))",
+        [
+            CONF + "::test_the_state_after_a_terminal_step_is_never_used[rcal]",
+            CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[rcal-0]",
+        ],
+    ),
+    "rcal_reward_reg_sign": (
+        "algorithms/rcal.py",
+        "ce + reward_reg * sparsity",
+        "ce - reward_reg * sparsity",
+        [
+            "tests/algorithms/test_rcal.py",
+            CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[rcal-0]",
+        ],
+    ),
+    "dsfn_no_terminal_mask": (
+        "algorithms/dsfn.py",
+        "done = torch.as_tensor(data.terminated, dtype=torch.float32)",
+        "done = torch.zeros(len(data.terminated))",
+        [
+            CONF + "::test_the_state_after_a_terminal_step_is_never_used[dsfn]",
+            CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[dsfn-0]",
+        ],
+    ),
+    "dsfn_reward_sign": (
+        "algorithms/dsfn.py",
+        "reward = (1.0 - c.gamma) * (phi_sa @",
+        "reward = -(1.0 - c.gamma) * (phi_sa @",
+        [CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[dsfn-0]"],
+    ),
+    "valuedice_no_absorbing_rows": (
+        "algorithms/valuedice.py",
+        "n_term = int(data.terminated.sum())",
+        "n_term = 0",
+        [
+            "tests/algorithms/test_valuedice.py",
+            CONF + "::test_the_state_after_a_terminal_step_is_never_used[valuedice]",
+            CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[valuedice-0]",
+        ],
+    ),
+    "transitions_terminal_from_truncated": (
+        "data/transitions.py",
+        "(t == T - 1) & ep.terminated)",
+        "(t == T - 1) & ep.truncated)",
+        ["tests/data", CONF + "::test_learns_a_nonlinear_expert_with_terminal_states"],
+    ),
+}
+
+
+def run(name: str) -> str:
+    rel, old, new, tests = MUTATIONS[name]
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "src"
+        shutil.copytree(ROOT / "src", src)
+        path = src / "ckil" / rel
+        text = path.read_text()
+        if text.count(old) != 1:
+            return f"{name}: stale (the text to mutate occurs {text.count(old)} times)"
+        path.write_text(text.replace(old, new))
+        env = {**os.environ, "PYTHONPATH": str(src), "CKIL_NO_PROGRESS": "1"}
+        cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-n", "0", "-p", "no:cacheprovider"]
+        proc = subprocess.run(
+            [*cmd, *tests], cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600
+        )
+        failed = re.findall(r"^FAILED (\S+)", proc.stdout, re.M)
+        if proc.returncode == 0:
+            return f"{name}: SURVIVED ({' '.join(tests)})"
+        if not failed:
+            return f"{name}: error (exit {proc.returncode}): {proc.stdout[-300:]}"
+        return f"{name}: killed by {', '.join(failed)}"
+
+
+if __name__ == "__main__":
+    for n in sys.argv[1:] or list(MUTATIONS):
+        print(run(n), flush=True)
