@@ -326,7 +326,7 @@ def test_bad_option_values(capsys, tmp_path, demo_file):
     line = run_error(capsys, "collect", "--env", "cartpole", "--epsilon", "2", "--out", out)
     assert "epsilon must be in [0, 1]" in line
     line = run_error(capsys, "collect", "--env", "cartpole", "--episodes", "0", "--out", out)
-    assert "n_episodes must be >= 1" in line
+    assert "--episodes: must be >= 1" in line
     line = run_error(
         capsys,
         "train",

@@ -126,7 +126,9 @@ def test_wrong_policy_format_version_and_kind(tmp_path, mlp):
     header = json.loads(json.dumps({"format": "ckil-policy", "format_version": 99, "policy": {}}))
     path = tmp_path / "v99.safetensors"
     save_file({"w": torch.zeros(1)}, str(path), metadata={"ckil": json.dumps(header)})
-    with pytest.raises(FormatError, match="policy format version 99; this ckil reads version 1"):
+    with pytest.raises(
+        FormatError, match="policy format version 99; this ckil reads versions 1, 2"
+    ):
         load_policy(path)
     header = {"format": "ckil-policy", "format_version": 1, "policy": {"kind": "tree"}}
     save_file({"w": torch.zeros(1)}, str(path), metadata={"ckil": json.dumps(header)})

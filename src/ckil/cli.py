@@ -17,7 +17,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ckil.errors import CkilError
+from ckil.errors import CkilError, ConfigError
+from ckil.fileio import atomic_write_text, check_output, json_default
 
 EXIT_USAGE = 2
 
@@ -42,21 +43,29 @@ class _Parser(argparse.ArgumentParser):
 
 def _emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
     if getattr(args, "json", False):
-        print(json.dumps(payload, default=_json_default))
+        print(json.dumps(payload, default=json_default))
     else:
         print(text)
 
 
-def _json_default(o: Any) -> Any:
-    import numpy as np
+def _count(low: int) -> Callable[[str], int]:
+    """argparse type: an integer >= ``low`` (seeds >= 0, workers and episodes >= 1)."""
 
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(type(o).__name__)
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {s!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {v}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+_SEED = _count(0)
+_POSITIVE = _count(1)
 
 
 def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
@@ -139,8 +148,11 @@ def _add_algo_options(p: argparse.ArgumentParser, algo: str) -> list[str]:
 # ------------------------------------------------------------------------ commands
 def cmd_collect(args: argparse.Namespace) -> int:
     from ckil.data import save_dataset
+    from ckil.data.io import dataset_path
     from ckil.experts import collect
 
+    expert_file = args.expert.split(":")[-1] if ":" in args.expert else None
+    check_output(dataset_path(args.out), inputs=[expert_file], what="--out")
     ds = collect(
         args.env,
         args.expert,
@@ -203,11 +215,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     from ckil.data import load_dataset
 
     get_learner_class(args.algo)  # an unknown algorithm is reported before any loading
+    inputs = [args.data, args.config]
+    # Outputs are checked before the (possibly long) training, so that a bad --out cannot
+    # throw a finished run away, and no output may overwrite an input.
+    check_output(args.out, inputs=inputs, what="--out")
+    if args.log:
+        check_output(args.log, inputs=[*inputs, args.out], what="--log")
     ds = load_dataset(args.data)
     _check_dataset_env(ds)
     overrides: dict[str, Any] = {}
     if args.config:
-        overrides.update(json.loads(Path(args.config).read_text()))
+        overrides.update(_read_json_options(args.config))
     for name in args.algo_fields:
         v = getattr(args, f"algo_{name}")
         if v is not None:
@@ -216,7 +234,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = learner.fit(_training_data(args, ds), progress=not args.no_progress)
     path = result.policy.save(args.out)
     if args.log:
-        Path(args.log).write_text(json.dumps(result.log.to_dict(), default=_json_default))
+        atomic_write_text(args.log, json.dumps(result.log.to_dict(), default=json_default))
     last = result.log.last()
     terms = ", ".join(f"{k}={v:.4g}" for k, v in last.items() if k != "step")
     text = f"trained {learner.name} on {ds.n_steps} steps in {result.wall_time_s:.1f}s -> {path}\nfinal log: {terms}"
@@ -232,6 +250,23 @@ def cmd_train(args: argparse.Namespace) -> int:
         text,
     )
     return 0
+
+
+def _read_json_options(path: str) -> dict[str, Any]:
+    """``train --config``: a JSON object of algorithm options."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"config file not found: {p}")
+    try:
+        raw = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ConfigError(f"{p}: not a JSON file of options ({msg})") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(
+            f"{p}: must hold a JSON object of algorithm options, got a {type(raw).__name__}"
+        )
+    return raw
 
 
 def _load_policy_arg(args: argparse.Namespace) -> tuple[Any, str]:
@@ -366,8 +401,8 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         default="heuristic",
         help="zoo | heuristic | random | sb3:[algo:]PATH | policy:PATH",
     )
-    c.add_argument("--episodes", type=int, default=10, help="number of episodes")
-    c.add_argument("--seed", type=int, default=0, help="episode i resets with seed SEED+i")
+    c.add_argument("--episodes", type=_POSITIVE, default=10, help="number of episodes")
+    c.add_argument("--seed", type=_SEED, default=0, help="episode i resets with seed SEED+i")
     c.add_argument(
         "--epsilon",
         type=float,
@@ -380,7 +415,7 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         action="store_true",
         help="sample the expert's actions instead of taking its argmax",
     )
-    c.add_argument("--n-envs", type=int, default=16, help="parallel environments")
+    c.add_argument("--n-envs", type=_POSITIVE, default=16, help="parallel environments")
     c.add_argument("--out", required=True, help="output .npz path")
     common(c)
     c.set_defaults(func=cmd_collect)
@@ -398,10 +433,13 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         "--config", default=None, help="JSON file of algorithm options (flags override it)"
     )
     t.add_argument(
-        "--stride", type=int, default=1, help="keep every STRIDE-th transition of each episode"
+        "--stride",
+        type=_POSITIVE,
+        default=1,
+        help="keep every STRIDE-th transition of each episode",
     )
     t.add_argument("--offset", default="0", help="subsampling offset: an integer or 'random'")
-    t.add_argument("--seed-offset", type=int, default=0, help="seed for --offset random")
+    t.add_argument("--seed-offset", type=_SEED, default=0, help="seed for --offset random")
     t.add_argument("--log", default=None, help="write the training log (JSON) here")
     common(t)
     algo = _scan_flag(argv, "--algo")
@@ -421,8 +459,8 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         help="evaluate an expert instead (zoo, heuristic, random, sb3:PATH)",
     )
     e.add_argument("--env", required=True, help="environment id or alias")
-    e.add_argument("--episodes", type=int, default=300, help="number of evaluation episodes")
-    e.add_argument("--seed", type=int, default=10_000, help="episode i resets with seed SEED+i")
+    e.add_argument("--episodes", type=_POSITIVE, default=300, help="number of evaluation episodes")
+    e.add_argument("--seed", type=_SEED, default=10_000, help="episode i resets with seed SEED+i")
     e.add_argument(
         "--variant",
         default="normal",
@@ -432,11 +470,11 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         "--sample", action="store_true", help="sample actions instead of taking the argmax"
     )
     e.add_argument(
-        "--n-envs", type=int, default=16, help="parallel environments per worker process"
+        "--n-envs", type=_POSITIVE, default=16, help="parallel environments per worker process"
     )
     e.add_argument(
         "--workers",
-        type=int,
+        type=_POSITIVE,
         default=min(4, os.cpu_count() or 1),
         help="worker processes (episodes split between them; numbers do not change)",
     )
@@ -463,9 +501,11 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     q.add_argument(
         "--algo", default="ckil", help="algorithm to train (default: CKIL, default configuration)"
     )
-    q.add_argument("--episodes", type=int, default=3, help="expert demonstration episodes")
-    q.add_argument("--eval-episodes", type=int, default=100, help="evaluation episodes per policy")
-    q.add_argument("--seed", type=int, default=0, help="seed for collection and training")
+    q.add_argument("--episodes", type=_POSITIVE, default=3, help="expert demonstration episodes")
+    q.add_argument(
+        "--eval-episodes", type=_POSITIVE, default=100, help="evaluation episodes per policy"
+    )
+    q.add_argument("--seed", type=_SEED, default=0, help="seed for collection and training")
     common(q)
     q.set_defaults(func=cmd_quickstart)
     for module in _EXTRA_COMMANDS:
@@ -490,6 +530,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CkilError, FileNotFoundError, json.JSONDecodeError) as err:
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__
         print(f"ckil: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as err:  # the file system refused (permissions, a full disk, ...)
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"ckil: error: {where}{err.strerror or err}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("ckil: interrupted", file=sys.stderr)

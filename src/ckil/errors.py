@@ -21,3 +21,16 @@ class ConfigError(CkilError, ValueError):
 
 class DivergenceError(CkilError, RuntimeError):
     """Training produced a non-finite value; the message names the term that blew up."""
+
+
+class IntegrityError(FormatError):
+    """A file's checksum does not match its contents, or its values are impossible (non-finite
+    weights, a non-positive standard deviation): it was corrupted or altered."""
+
+
+class OutputError(CkilError, OSError):
+    """An output path cannot be written (a directory, read-only, one of the command's inputs)."""
+
+
+class LockError(CkilError, RuntimeError):
+    """Another process holds the lock on a results file."""

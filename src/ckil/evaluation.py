@@ -122,6 +122,10 @@ def rollout(
     the numbers do not change. ``episode_offset`` numbers this call's episodes from there
     (used by the workers).
     """
+    if int(n_workers) < 1:
+        raise CkilError(f"n_workers must be >= 1, got {n_workers}")
+    if int(seed) < 0:
+        raise CkilError(f"seed must be >= 0, got {seed}")
     if int(n_workers) > 1 and n_episodes > 1:
         return _rollout_parallel(
             env_id,
@@ -233,6 +237,12 @@ def rollout(
 _FORK_POLICY: Any = None
 
 
+def _init_rollout_worker() -> None:
+    from ckil.workers import exit_with_parent
+
+    exit_with_parent()  # no orphans: the worker ends within seconds when its parent dies
+
+
 def _rollout_worker(
     args: tuple[Any, ...],
 ) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]] | None]:
@@ -265,7 +275,9 @@ def _rollout_parallel(
     global _FORK_POLICY
     _FORK_POLICY = policy
     bar = progress_bar(total=n_episodes, desc=desc, disable=not progress, unit="ep")
-    with ProcessPoolExecutor(w, mp_context=mp.get_context("fork")) as pool:
+    with ProcessPoolExecutor(
+        w, mp_context=mp.get_context("fork"), initializer=_init_rollout_worker
+    ) as pool:
         parts = []
         for part in pool.map(_rollout_worker, tasks):
             parts.append(part)

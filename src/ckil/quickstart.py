@@ -26,8 +26,11 @@ def run_quickstart(
     from ckil.data import save_dataset
     from ckil.evaluation import evaluate, random_return
     from ckil.experts import collect, get_expert
+    from ckil.fileio import atomic_write_text, check_output
 
-    out = Path(out)
+    out = check_output(out, what="quickstart folder", directory=True)
+    for name in ("dataset.npz", "policy.safetensors", "results.json", "comparison.png"):
+        check_output(out / name, what="quickstart output")
     out.mkdir(parents=True, exist_ok=True)
     ds = collect(ENV_ID, "heuristic", episodes, seed, progress=progress)
     save_dataset(ds, out / "dataset.npz")
@@ -55,7 +58,7 @@ def run_quickstart(
         "policy": str(out / "policy.safetensors"),
         "dataset": str(out / "dataset.npz"),
     }
-    (out / "results.json").write_text(json.dumps(res, indent=2))
+    atomic_write_text(out / "results.json", json.dumps(res, indent=2))
     return res
 
 
@@ -78,5 +81,10 @@ def _plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
     ax.set_title(title, fontsize=10)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    from ckil.fileio import atomic_write
+
+    try:
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, dpi=120, format="png")
+    finally:
+        plt.close(fig)

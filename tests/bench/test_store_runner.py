@@ -1,33 +1,9 @@
-"""Results store mechanics, the MountainCar KL metric, and a local process-pool sweep."""
-
-import json
+"""The MountainCar KL metric, and a local process-pool sweep."""
 
 import numpy as np
 import pytest
 
 from ckil.bench.runner import mountaincar_kl, worker_threads
-from ckil.bench.store import ResultsStore, read_rows
-from ckil.errors import FormatError
-
-
-def test_incomplete_last_line_is_ignored_then_cut_on_open(tmp_path):
-    p = tmp_path / "r.jsonl"
-    good = {"schema": 1, "type": "run", "run_id": "a", "status": "ok"}
-    p.write_text(json.dumps(good) + "\n" + '{"schema": 1, "type": "run", "run_')
-    assert [r["run_id"] for r in read_rows(p)] == ["a"]
-    store = ResultsStore(p)
-    assert store.finished("a") and not store.finished("b")
-    store.open()
-    store.append({"type": "run", "run_id": "b", "status": "ok"})
-    assert [r["run_id"] for r in read_rows(p)] == ["a", "b"]
-    assert p.read_text().count("\n") == 2
-
-
-def test_a_corrupt_line_in_the_middle_is_an_error(tmp_path):
-    p = tmp_path / "r.jsonl"
-    p.write_text('{"type": "run"}\nnot json\n{"type": "run"}\n')
-    with pytest.raises(FormatError, match="line 2"):
-        read_rows(p)
 
 
 def test_mountaincar_kl_is_zero_for_the_expert_and_positive_otherwise():

@@ -8,6 +8,7 @@ import sys
 from typing import Any
 
 from ckil.errors import CkilError
+from ckil.fileio import check_output
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -18,6 +19,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise CkilError("give either --profile or --config, not both")
     cfg = load_config(args.config) if args.config else load_profile(args.profile or "quick")
     results = args.results or f"bench-{cfg.name}.jsonl"
+    check_output(results, inputs=[args.config], what="results file")
     quiet = bool(args.json)
 
     def log(msg: str) -> None:

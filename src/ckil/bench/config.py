@@ -307,7 +307,7 @@ def _env_tau(
         env_id = _resolve_env(src, f"{where} key", env_key)
         out[env_id] = {}
         for tau_key, opts in _table(src, f"{where}.{env_key}", per_tau).items():
-            if not tau_key.isdigit():
+            if not (tau_key.isascii() and tau_key.isdigit()):
                 raise _err(src, f"{where}.{env_key}", f"keys must be taus, got {tau_key!r}")
             out[env_id][str(int(tau_key))] = _table(src, f"{where}.{env_key}.{tau_key}", opts)
     return out

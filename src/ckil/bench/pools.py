@@ -1,31 +1,26 @@
-"""Where the expert pools come from, and the per-repeat draw of tau episodes.
+"""The benchmark's expert pools, and the per-repeat draw of tau episodes.
 
-A pool is ``size`` episodes of an expert on one environment. When the module
-``ckil.experts.pools`` exists (the shipped RL-Zoo pools), :func:`get_pool` asks its
-``get_pool(env_id, expert=..., n_episodes=..., seed=..., cache_dir=..., progress=...)``
-for every pool with ``epsilon == 0``, and for ``epsilon > 0`` too if that function takes an
-``epsilon`` argument. Otherwise, and for experts that module does not know (it raises
-:class:`~ckil.errors.CkilError`), the pool is collected here with
-:func:`ckil.experts.collect` (``heuristic``, ``sb3:PATH``, ``policy:PATH``) and cached as
-``<cache_dir>/bench-pools/<env>-<expert>-n<size>-s<seed>-e<epsilon>.npz``.
+A pool is ``size`` episodes of an expert on one environment. :func:`get_pool` is ckil's one
+pool cache, :func:`ckil.experts.pools.get_pool` (keyed by the pool's full spec, checked on
+load, rebuilt with a notice when corrupt or mismatched), with the ``[pool]`` table's
+``epsilon`` passed as given, and an in-process memo so that a sweep builds or reads each
+pool once.
 
-The cache directory is ``$CKIL_CACHE_DIR`` if set, else ``~/.cache/ckil``. Files are written
-to a temporary name and renamed, so concurrent workers building the same pool are harmless.
+The cache directory is ``$CKIL_CACHE_DIR`` if set, else ``~/.cache/ckil`` (pools live in its
+``pools/`` folder).
 """
 
 from __future__ import annotations
 
-import importlib
-import inspect
 import os
-import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ckil.data import Dataset, load_dataset, save_dataset
+from ckil.data import Dataset
 from ckil.errors import CkilError
+from ckil.experts import pools as expert_pools
 
 __all__ = ["cache_dir", "draw_episodes", "get_pool", "pool_source"]
 
@@ -33,31 +28,18 @@ _MEMO: dict[tuple[Any, ...], Dataset] = {}
 
 
 def cache_dir(override: str | Path | None = None) -> Path:
+    """The ckil cache root: ``override``, else ``$CKIL_CACHE_DIR``, else ``~/.cache/ckil``."""
     if override is not None:
         return Path(override)
     env = os.environ.get("CKIL_CACHE_DIR")
     return Path(env) if env else Path.home() / ".cache" / "ckil"
 
 
-def _pools_module() -> Any:
-    try:
-        return importlib.import_module("ckil.experts.pools")
-    except ImportError:
-        return None
-
-
-def pool_source(expert: str, epsilon: float) -> str:
-    """``"ckil.experts.pools"`` or ``"collect"``: which code builds this pool."""
-    mod = _pools_module()
-    if mod is None or not hasattr(mod, "get_pool"):
-        return "collect"
-    if epsilon > 0 and "epsilon" not in inspect.signature(mod.get_pool).parameters:
-        return "collect"
-    return "ckil.experts.pools"
-
-
-def _safe(s: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", s)
+def pool_source(
+    env_id: str, expert: str, size: int, seed: int = 0, epsilon: float = 0.0, cache: Any = None
+) -> str:
+    """Where this pool is cached (the file :func:`get_pool` reads or writes)."""
+    return str(expert_pools.pool_path(env_id, expert, size, seed, cache_dir(cache), epsilon))
 
 
 def get_pool(
@@ -74,41 +56,16 @@ def get_pool(
     key = (env_id, expert, int(size), int(seed), float(epsilon), str(cache_dir(cache)))
     if key in _MEMO:
         return _MEMO[key]
-    ds = None
-    if pool_source(expert, epsilon) == "ckil.experts.pools":
-        kwargs: dict[str, Any] = dict(
-            expert=expert, n_episodes=size, seed=seed, cache_dir=cache_dir(cache), progress=progress
-        )
-        if epsilon > 0:
-            kwargs["epsilon"] = epsilon
-        try:
-            ds = _pools_module().get_pool(env_id, **kwargs)
-        except CkilError:
-            if expert == "zoo":
-                raise
-            ds = None  # an expert that module does not serve: collect it here
-    if ds is None:
-        if expert == "zoo":
-            raise CkilError(
-                "pool expert 'zoo' needs ckil.experts.pools, which this ckil does not have; "
-                "use expert = 'heuristic' in the [pool] table"
-            )
-        path = (
-            cache_dir(cache)
-            / "bench-pools"
-            / _safe(f"{env_id}-{expert}-n{size}-s{seed}-e{epsilon:g}.npz")
-        )
-        if path.exists():
-            ds = load_dataset(path)
-        else:
-            from ckil.experts import collect
-
-            ds = collect(env_id, expert, size, seed, epsilon=epsilon, progress=progress)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-            save_dataset(ds, tmp)
-            os.replace(tmp, path)
-    if len(ds.episodes) < size:
+    ds: Dataset = expert_pools.get_pool(
+        env_id,
+        expert=expert,
+        n_episodes=size,
+        seed=seed,
+        cache_dir=cache_dir(cache),
+        progress=progress,
+        epsilon=float(epsilon),
+    )
+    if len(ds.episodes) < size:  # pragma: no cover - the cache checks the episode count
         raise CkilError(f"pool for {env_id} holds {len(ds.episodes)} episodes, fewer than {size}")
     _MEMO[key] = ds
     return ds

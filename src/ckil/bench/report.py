@@ -32,6 +32,7 @@ import numpy as np
 from ckil.bench import paper
 from ckil.bench.store import read_rows
 from ckil.errors import CkilError
+from ckil.fileio import atomic_write, atomic_write_text, check_output
 
 __all__ = ["aggregate", "write_report"]
 
@@ -147,8 +148,11 @@ def _curve(
 
 def _save(fig: Any, path: Path) -> None:
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    _plt().close(fig)
+    try:
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, dpi=120, format=path.suffix.lstrip(".") or "png")
+    finally:
+        _plt().close(fig)
 
 
 def _returns_plot(
@@ -239,7 +243,9 @@ def write_report(
     failed = [r for r in latest if r["status"] != "ok"]
     refs_rows = [r for r in rows if r["type"] == "reference"]
     sweeps = [r for r in rows if r["type"] == "sweep"]
-    out = Path(out)
+    out = check_output(out, inputs=[results], what="report", directory=True)
+    for name in ("report.md",):
+        check_output(out / name, inputs=[results], what="report file")
     out.mkdir(parents=True, exist_ok=True)
 
     def refs_for(r: dict[str, Any]) -> dict[str, Any] | None:
@@ -366,7 +372,7 @@ def write_report(
             )
         md.append("")
     report = out / "report.md"
-    report.write_text("\n".join(md))
+    atomic_write_text(report, "\n".join(md))
     return {
         "report": str(report),
         "figures": figures,

@@ -79,20 +79,10 @@ def worker_threads(workers: int) -> int:
     return n
 
 
-def _exit_with_parent(parent: int) -> None:
-    """A worker whose driver died (killed, crashed) stops instead of running on as an orphan;
-    only the driver writes results, so nothing finished is lost."""
-    import time
-
-    while os.getppid() == parent:
-        time.sleep(2.0)
-    os._exit(1)
-
-
 def _init_worker(threads: int) -> None:
-    import threading
+    from ckil.workers import exit_with_parent
 
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
+    exit_with_parent()  # a worker whose driver died stops instead of running on as an orphan
     os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ["MKL_NUM_THREADS"] = str(threads)
     os.environ.setdefault("CKIL_NO_PROGRESS", "1")
@@ -285,7 +275,40 @@ def run_sweep(
     progress: bool = True,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Run every unfinished run of ``cfg``, appending rows to ``results`` as they finish."""
+    """Run every unfinished run of ``cfg``, appending rows to ``results`` as they finish.
+
+    The results file is locked for the whole sweep (:class:`~ckil.bench.store.ResultsStore`):
+    a second sweep on the same file fails at once with one line naming this process."""
+    store = ResultsStore(results)
+    store.open(log=log)
+    try:
+        return _run_sweep(
+            cfg,
+            store,
+            workers=workers,
+            ray=ray,
+            ray_address=ray_address,
+            cache=cache,
+            retry_failed=retry_failed,
+            progress=progress,
+            log=log,
+        )
+    finally:
+        store.close()
+
+
+def _run_sweep(
+    cfg: SweepConfig,
+    store: ResultsStore,
+    *,
+    workers: int | None,
+    ray: bool,
+    ray_address: str | None,
+    cache: str | None,
+    retry_failed: bool,
+    progress: bool,
+    log: Callable[[str], None],
+) -> dict[str, Any]:
     from ckil.bench.pools import get_pool, pool_source
     from ckil.progress import progress_bar
 
@@ -300,8 +323,6 @@ def run_sweep(
         log(f"notice: {n}")
     if not runs:
         raise CkilError(f"sweep {cfg.name!r} has no runs (no registered algorithm matched)")
-    store = ResultsStore(results)
-    store.open()
     failed_ids = {r["run_id"] for r in store.rows if r["type"] == "run" and r["status"] == "failed"}
 
     def pending(rid: str) -> bool:
@@ -319,8 +340,8 @@ def run_sweep(
         k = stable_hash([r.env_id, r.pool])
         if k not in pools:
             p = r.pool
-            src = pool_source(p["expert"], p["epsilon"])
-            log(f"pool {r.env_id}: {p['size']} episodes of {p['expert']} (source: {src})")
+            src = pool_source(r.env_id, p["expert"], p["size"], p["seed"], p["epsilon"], cache)
+            log(f"pool {r.env_id}: {p['size']} episodes of {p['expert']} (cache: {src})")
             pools[k] = get_pool(
                 r.env_id,
                 p["expert"],

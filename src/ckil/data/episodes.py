@@ -26,7 +26,31 @@ import numpy as np
 
 from ckil.errors import DataError
 
-__all__ = ["Dataset", "Episode", "from_arrays"]
+__all__ = ["MAX_ACTIONS", "Dataset", "Episode", "from_arrays"]
+
+MAX_ACTIONS = 2**16
+"""Largest discrete action space a :class:`Dataset` accepts (65,536): every learner keeps
+per-action tables or output layers, so a corrupt ``n_actions`` of 10**12 must fail here, not
+as an out-of-memory error deep inside training."""
+
+
+def _array(name: str, x: Any, dtype: Any = None) -> np.ndarray:
+    """``np.asarray(x, dtype)``, with numpy's conversion errors as one-line DataErrors."""
+    try:
+        return np.asarray(x) if dtype is None else np.asarray(x, dtype=dtype)
+    except (ValueError, TypeError, OverflowError) as err:
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise DataError(f"{name} cannot be read as an array ({msg})") from None
+
+
+def _count(name: str, v: Any) -> int:
+    """An integer count (a Python or NumPy integer, not a bool or a float)."""
+    if isinstance(v, bool | np.bool_):
+        raise DataError(f"{name} must be an integer, got {v!r}")
+    try:
+        return int(v.__index__())
+    except (AttributeError, TypeError):
+        raise DataError(f"{name} must be an integer, got {v!r}") from None
 
 
 def _flat2d(a: np.ndarray) -> np.ndarray:
@@ -51,7 +75,9 @@ class Episode:
     truncated: bool = False
 
     def __post_init__(self) -> None:
-        obs = np.asarray(self.observations)
+        obs = _array("observations", self.observations)
+        if obs.ndim == 0:
+            raise DataError("observations must be a 2-D array (T+1, d), got a scalar")
         if obs.ndim == 1:
             obs = obs[:, None]
         elif obs.ndim > 2:
@@ -61,7 +87,7 @@ class Episode:
         if not np.issubdtype(obs.dtype, np.number) or np.issubdtype(obs.dtype, np.complexfloating):
             raise DataError(f"observations must be real numbers, got dtype {obs.dtype}")
         obs = obs.astype(np.float64)
-        acts = np.asarray(self.actions)
+        acts = _array("actions", self.actions)
         if acts.ndim != 1:
             raise DataError(f"actions must be a 1-D array (T,), got shape {acts.shape}")
         if acts.size and not np.issubdtype(acts.dtype, np.integer):
@@ -89,7 +115,10 @@ class Episode:
             raise DataError(f"actions must be >= 0, got {int(acts.min())}")
         rew = self.rewards
         if rew is not None:
-            rew = np.asarray(rew, dtype=np.float64)
+            rew = _array("rewards", rew)
+            if rew.dtype.kind not in "biuf":
+                raise DataError(f"rewards must be real numbers, got dtype {rew.dtype}")
+            rew = rew.astype(np.float64)
             if rew.shape != acts.shape:
                 raise DataError(
                     f"length mismatch: rewards has shape {rew.shape}, actions has {acts.shape}"
@@ -145,8 +174,15 @@ class Dataset:
             if not isinstance(ep, Episode):
                 raise DataError(f"episode {i}: expected an Episode, got {type(ep).__name__}")
             checked.append(ep)
-        if int(self.n_actions) < 1:
-            raise DataError(f"n_actions must be >= 1, got {self.n_actions}")
+        n_actions = _count("n_actions", self.n_actions)
+        if not 1 <= n_actions <= MAX_ACTIONS:
+            raise DataError(f"n_actions must be >= 1 and <= {MAX_ACTIONS}, got {n_actions}")
+        if not isinstance(self.obs_dim, int | np.integer) or isinstance(self.obs_dim, bool):
+            raise DataError(f"obs_dim must be an integer, got {self.obs_dim!r}")
+        if self.env_id is not None and not isinstance(self.env_id, str):
+            raise DataError(f"env_id must be a string or None, got {self.env_id!r}")
+        if not isinstance(self.metadata, dict):
+            raise DataError(f"metadata must be a dict, got {type(self.metadata).__name__}")
         d0 = eps[0].obs_dim
         if self.obs_dim not in (-1, d0):
             raise DataError(
@@ -159,14 +195,14 @@ class Dataset:
                     f"but episode 0 has {d0}"
                 )
             hi = int(ep.actions.max())
-            if hi >= int(self.n_actions):
-                step = int(np.argmax(ep.actions >= int(self.n_actions)))
+            if hi >= n_actions:
+                step = int(np.argmax(ep.actions >= n_actions))
                 raise DataError(
                     f"episode {i}: field 'actions' has value {hi} at step {step}, "
-                    f"out of range for {self.n_actions} actions"
+                    f"out of range for {n_actions} actions"
                 )
         object.__setattr__(self, "episodes", eps)
-        object.__setattr__(self, "n_actions", int(self.n_actions))
+        object.__setattr__(self, "n_actions", n_actions)
         object.__setattr__(self, "obs_dim", int(d0))
         object.__setattr__(self, "metadata", dict(self.metadata))
 
@@ -306,23 +342,39 @@ def from_arrays(
         n_actions: size of the action space; inferred as ``max(actions) + 1`` if omitted.
         env_id: Gymnasium id the data came from, if known.
     """
-    obs = np.asarray(observations)
+    obs = _array("observations", observations)
+    if obs.ndim == 0:
+        raise DataError("observations must be an array (N, d), got a scalar")
     if obs.ndim == 1:
         obs = obs[:, None]
     obs = _flat2d(obs)
-    acts = np.asarray(actions)
+    acts = _array("actions", actions)
     if acts.ndim != 1:
         raise DataError(f"actions must be a 1-D array, got shape {acts.shape}")
     n = acts.shape[0]
     if n == 0:
         raise DataError("actions is empty")
-    term = np.zeros(n, bool) if terminated is None else np.asarray(terminated, bool).reshape(-1)
-    trunc = np.zeros(n, bool) if truncated is None else np.asarray(truncated, bool).reshape(-1)
+
+    def flags(name: str, x: Any) -> np.ndarray:
+        if x is None:
+            return np.zeros(n, bool)
+        a = _array(name, x)
+        if a.dtype.kind not in "biuf":
+            raise DataError(f"{name} must hold booleans, got dtype {a.dtype}")
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            raise DataError(f"{name} contains NaN or inf")
+        return a.astype(bool).reshape(-1)
+
+    term = flags("terminated", terminated)
+    trunc = flags("truncated", truncated)
     for nm, arr in (("terminated", term), ("truncated", trunc)):
         if arr.shape[0] != n:
             raise DataError(f"length mismatch: {nm} has {arr.shape[0]} entries, actions has {n}")
     if episode_lengths is not None:
-        lengths = np.asarray(episode_lengths, dtype=np.int64).reshape(-1)
+        lengths = _array("episode_lengths", episode_lengths).reshape(-1)
+        if lengths.size and not np.issubdtype(lengths.dtype, np.integer):
+            raise DataError(f"episode_lengths must hold integers, got dtype {lengths.dtype}")
+        lengths = lengths.astype(np.int64)
         if np.any(lengths <= 0):
             raise DataError("episode_lengths must all be positive (an episode cannot be empty)")
         if int(lengths.sum()) != n:
@@ -334,11 +386,13 @@ def from_arrays(
     else:
         ranges = _boundaries_from_flags(term | trunc)
     n_eps = len(ranges)
-    rew = None if rewards is None else np.asarray(rewards, dtype=np.float64).reshape(-1)
+    rew = None if rewards is None else _array("rewards", rewards).reshape(-1)
     if rew is not None and rew.shape[0] != n:
         raise DataError(f"length mismatch: rewards has {rew.shape[0]} entries, actions has {n}")
-    nxt = None if next_observations is None else np.asarray(next_observations)
+    nxt = None if next_observations is None else _array("next_observations", next_observations)
     if nxt is not None:
+        if nxt.ndim == 0:
+            raise DataError("next_observations must be an array (N, d), got a scalar")
         nxt = _flat2d(nxt[:, None] if nxt.ndim == 1 else nxt)
         if nxt.shape[0] != n:
             raise DataError(
@@ -355,6 +409,10 @@ def from_arrays(
         raise DataError(
             f"length mismatch: observations has {obs.shape[0]} rows; expected {n} (with "
             f"next_observations) or {n + n_eps} ({n} steps plus one final row per episode)"
+        )
+    if nxt is not None and nxt.shape[1] != obs.shape[1]:
+        raise DataError(
+            f"next_observations has dimension {nxt.shape[1]}, observations has {obs.shape[1]}"
         )
     if nxt is not None and obs.shape[0] != n:
         raise DataError(f"length mismatch: observations has {obs.shape[0]} rows, actions has {n}")
@@ -376,4 +434,6 @@ def from_arrays(
             raise DataError(f"episode {e}: {err}") from None
     if n_actions is None:
         n_actions = int(max(int(np.max(ep.actions)) for ep in episodes)) + 1
-    return Dataset(tuple(episodes), int(n_actions), -1, env_id, dict(metadata or {}))
+    if metadata is not None and not isinstance(metadata, dict):
+        raise DataError(f"metadata must be a dict, got {type(metadata).__name__}")
+    return Dataset(tuple(episodes), n_actions, -1, env_id, dict(metadata or {}))

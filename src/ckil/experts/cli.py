@@ -78,9 +78,10 @@ def cmd_experts_measure(args: argparse.Namespace) -> int:
 
     if args.write_card:
         card = heuristic_card(args.env, args.episodes, progress=not args.no_progress)
+        from ckil.fileio import atomic_write_text
+
         out = Path(args.write_card) / f"{card['env_id']}.json"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(card, indent=2) + "\n")
+        atomic_write_text(out, json.dumps(card, indent=2) + "\n")
         m, label = card["evaluation"], f"wrote {out}: "
     else:
         m, label = measure_zoo_expert(args.env, args.episodes, progress=not args.no_progress), ""
@@ -100,10 +101,8 @@ def cmd_experts_measure(args: argparse.Namespace) -> int:
 
 
 def cmd_pool(args: argparse.Namespace) -> int:
-    from ckil.experts.pools import get_pool, pool_path
+    from ckil.experts.pools import get_pool
 
-    path = pool_path(args.env, args.expert, args.episodes, args.seed, args.cache_dir)
-    cached = path.exists() and not args.rebuild
     ds, info = get_pool(
         args.env,
         expert=args.expert,
@@ -115,6 +114,7 @@ def cmd_pool(args: argparse.Namespace) -> int:
         return_info=True,
     )
     s = ds.summary()
+    cached = info["cached"]
     how = "loaded from cache" if cached else f"built in {info['build_s']:.1f}s"
     text = (
         f"pool {s['env_id']} (expert {args.expert}, seed {args.seed}): {s['episodes']} episodes, "

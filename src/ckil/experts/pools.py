@@ -16,15 +16,26 @@ writes it to the cache first.
 * Cache folder: ``<ckil cache>/pools``, where the ckil cache is ``cache_dir`` if given,
   else ``$CKIL_CACHE_DIR`` if set, else ``~/.cache/ckil`` (the same root ``ckil bench``
   uses for its own cache).
-* Cache key: the file name holds the environment, the expert, epsilon, ``n_episodes``,
-  ``seed`` and a digest of the expert: the bytes of the shipped or given model file, or the
-  ckil version for built-in heuristics. A retrained shipped expert therefore never reuses
-  a stale pool. Files are written atomically (temporary file, then rename).
+* Cache key: the full spec of the pool (:func:`pool_spec`: environment, expert, a digest of
+  the expert -- the bytes of the shipped or given model file, or the ckil version for
+  built-in heuristics --, epsilon, ``n_episodes``, ``seed`` and the pool format). The file
+  name holds a readable part and a hash of that spec, so a retrained shipped expert never
+  reuses a stale pool.
+* Integrity: each cache file stores its spec and a SHA-256 of its episodes (observations,
+  actions, rewards, flags) in its metadata. On load both are checked; a file that does not
+  load, whose spec differs from the one asked for (for example another environment's pool
+  copied over it) or whose checksum does not match is rebuilt, with a one-line notice on the
+  ``ckil`` logger (printed to stderr when logging is not configured). Files are written
+  atomically (:mod:`ckil.fileio`), so concurrent builders of one pool are harmless.
+* This is the one pool cache of ckil: ``ckil pool``, ``ckil bench`` (through
+  :mod:`ckil.bench.pools`) and the study scripts all use :func:`get_pool`.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+import logging
 import os
 import re
 import time
@@ -35,10 +46,22 @@ from ckil.data.episodes import Dataset
 from ckil.envs.registry import resolve_env_id
 from ckil.errors import CkilError
 
-__all__ = ["POOL_ENVS", "POOL_SIZE", "cache_root", "get_pool", "load_pool", "pool_path"]
+__all__ = [
+    "POOL_ENVS",
+    "POOL_SIZE",
+    "cache_root",
+    "episodes_digest",
+    "get_pool",
+    "load_pool",
+    "pool_path",
+    "pool_spec",
+]
 
 POOL_ENVS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3", "MountainCar-v0")
 POOL_SIZE = 1000
+POOL_FORMAT = 2  # bump when the way a pool is built changes; old cache files are then rebuilt
+
+logger = logging.getLogger("ckil")
 
 
 def cache_root(cache_dir: str | os.PathLike[str] | None = None) -> Path:
@@ -84,6 +107,52 @@ def _epsilon(expert: str, env_id: str, epsilon: float | None) -> float:
     return zoo_epsilon(env_id) if expert == "zoo" else 0.0
 
 
+def pool_spec(
+    env_id: str,
+    expert: str = "zoo",
+    n_episodes: int = POOL_SIZE,
+    seed: int = 0,
+    epsilon: float | None = None,
+) -> dict[str, Any]:
+    """The full spec that identifies a pool: what the cache is keyed by and checks on load."""
+    env_id = resolve_env_id(env_id)
+    return {
+        "pool_format": POOL_FORMAT,
+        "env_id": env_id,
+        "expert": expert,
+        "expert_digest": _expert_digest(expert, env_id),
+        "epsilon": _epsilon(expert, env_id, epsilon),
+        "n_episodes": int(n_episodes),
+        "seed": int(seed),
+        "actions": "deterministic",
+    }
+
+
+def episodes_digest(ds: Dataset) -> str:
+    """SHA-256 (hex) of a dataset's episodes: every observation, action and reward byte and
+    the terminated / truncated flags, in order, plus ``n_actions``."""
+    import numpy as np
+
+    h = hashlib.sha256(f"n_actions={ds.n_actions};episodes={len(ds.episodes)}".encode())
+    for ep in ds.episodes:
+        h.update(np.ascontiguousarray(ep.observations, np.float64).tobytes())
+        h.update(np.ascontiguousarray(ep.actions, np.int64).tobytes())
+        if ep.rewards is not None:
+            h.update(np.ascontiguousarray(ep.rewards, np.float64).tobytes())
+        h.update(f"|{len(ep)}|{int(ep.terminated)}{int(ep.truncated)}|".encode())
+    return h.hexdigest()
+
+
+def _spec_path(spec: dict[str, Any], cache_dir: str | os.PathLike[str] | None) -> Path:
+    expert = str(spec["expert"])
+    name = re.sub(r"[^A-Za-z0-9]+", "-", expert.split(":")[0] if ":" in expert else expert)
+    key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+    return cache_root(cache_dir) / (
+        f"{spec['env_id']}_{name}_eps{spec['epsilon']:g}_n{spec['n_episodes']}"
+        f"_seed{spec['seed']}_{key}.npz"
+    )
+
+
 def pool_path(
     env_id: str,
     expert: str = "zoo",
@@ -93,13 +162,27 @@ def pool_path(
     epsilon: float | None = None,
 ) -> Path:
     """Where the pool with these arguments is (or would be) cached."""
-    env_id = resolve_env_id(env_id)
-    eps = _epsilon(expert, env_id, epsilon)
-    name = re.sub(r"[^A-Za-z0-9]+", "-", expert.split(":")[0] if ":" in expert else expert)
-    digest = _expert_digest(expert, env_id)
-    return cache_root(cache_dir) / (
-        f"{env_id}_{name}-{digest}_eps{eps:g}_n{int(n_episodes)}_seed{int(seed)}.npz"
-    )
+    return _spec_path(pool_spec(env_id, expert, n_episodes, seed, epsilon), cache_dir)
+
+
+def _load_cached(path: Path, spec: dict[str, Any]) -> tuple[Dataset | None, str]:
+    """The cached pool if it loads and matches ``spec`` and its checksum; else (None, why)."""
+    from ckil.data.io import load_dataset
+
+    try:
+        ds = load_dataset(path)
+    except (CkilError, OSError) as err:
+        return None, f"it does not load ({str(err).splitlines()[0] if str(err) else err})"
+    stored = ds.metadata.get("pool_spec")
+    if stored != spec:
+        if isinstance(stored, dict) and stored.get("env_id") != spec["env_id"]:
+            return None, f"it holds a pool of {stored.get('env_id')}, not {spec['env_id']}"
+        return None, "its spec does not match the requested pool"
+    if len(ds.episodes) != spec["n_episodes"] or ds.env_id != spec["env_id"]:
+        return None, "its episodes do not match its spec"
+    if ds.metadata.get("pool_sha256") != episodes_digest(ds):
+        return None, "its checksum does not match its contents"
+    return ds, ""
 
 
 def get_pool(
@@ -120,30 +203,42 @@ def get_pool(
     Returns the :class:`~ckil.data.Dataset`; with ``return_info=True`` a pair ``(dataset,
     info)`` where ``info`` has ``path``, ``cached`` and ``build_s`` (0 when loaded).
     """
-    from ckil.data.io import load_dataset, save_dataset
+    from ckil.data.io import save_dataset
     from ckil.experts.collect import collect
+    from ckil.fileio import check_output
 
     if int(n_episodes) < 1:
         raise CkilError(f"n_episodes must be >= 1, got {n_episodes}")
-    env_id = resolve_env_id(env_id)
-    eps = _epsilon(expert, env_id, epsilon)
-    path = pool_path(env_id, expert, n_episodes, seed, cache_dir, eps)
+    if int(seed) < 0:
+        raise CkilError(f"seed must be >= 0, got {seed}")
+    spec = pool_spec(env_id, expert, n_episodes, seed, epsilon)
+    env_id = spec["env_id"]
+    path = _spec_path(spec, cache_dir)
     info: dict[str, Any] = {"path": str(path), "cached": False, "build_s": 0.0}
+    ds: Dataset | None = None
     if path.exists() and not rebuild:
-        ds = load_dataset(path)
-        info["cached"] = True
-    else:
+        ds, why = _load_cached(path, spec)
+        if ds is None:
+            logger.warning(f"notice: pool cache {path}: {why}; rebuilding it")
+        else:
+            info["cached"] = True
+    if ds is None:
+        check_output(path, what="pool cache file")  # before the (long) collection
         t0 = time.perf_counter()
-        ds = collect(
+        built = collect(
             env_id,
             expert,
             int(n_episodes),
             int(seed),
-            epsilon=eps,
+            epsilon=spec["epsilon"],
             n_envs=n_envs,
             progress=progress,
         )
-        ds = Dataset(ds.episodes, ds.n_actions, -1, env_id, {**ds.metadata, "pool": True})
+        meta = {**built.metadata, "pool": True, "pool_spec": spec}
+        ds = Dataset(built.episodes, built.n_actions, -1, env_id, meta)
+        ds = Dataset(
+            ds.episodes, ds.n_actions, -1, env_id, {**meta, "pool_sha256": episodes_digest(ds)}
+        )
         info["build_s"] = time.perf_counter() - t0
         save_dataset(ds, path)
     return (ds, info) if return_info else ds
