@@ -34,6 +34,7 @@ __all__ = [
     "fsync_dir",
     "json_default",
     "same_file",
+    "save_figure",
 ]
 
 PathLike = str | os.PathLike[str]
@@ -117,6 +118,14 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
 def atomic_write_text(path: PathLike, text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path`` atomically. Returns the path."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def save_figure(fig: Any, path: PathLike, dpi: int = 120) -> Path:
+    """``fig.savefig(path)``, atomically; the format follows the suffix (default PNG)."""
+    path = Path(path)
+    with atomic_write(path, "wb") as f:
+        fig.savefig(f, dpi=dpi, format=path.suffix.lstrip(".") or "png")
+    return path
 
 
 def same_file(a: PathLike, b: PathLike) -> bool:

@@ -81,10 +81,9 @@ def _plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
     ax.set_title(title, fontsize=10)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    from ckil.fileio import atomic_write
+    from ckil.fileio import save_figure
 
     try:
-        with atomic_write(path, "wb") as f:
-            fig.savefig(f, dpi=120, format="png")
+        save_figure(fig, path, dpi=120)
     finally:
         plt.close(fig)

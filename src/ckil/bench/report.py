@@ -32,7 +32,7 @@ import numpy as np
 from ckil.bench import paper
 from ckil.bench.store import read_rows
 from ckil.errors import CkilError
-from ckil.fileio import atomic_write, atomic_write_text, check_output
+from ckil.fileio import atomic_write_text, check_output, save_figure
 
 __all__ = ["aggregate", "write_report"]
 
@@ -149,8 +149,7 @@ def _curve(
 def _save(fig: Any, path: Path) -> None:
     fig.tight_layout()
     try:
-        with atomic_write(path, "wb") as f:
-            fig.savefig(f, dpi=120, format=path.suffix.lstrip(".") or "png")
+        save_figure(fig, path, dpi=120)
     finally:
         _plt().close(fig)
 

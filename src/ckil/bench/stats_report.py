@@ -48,6 +48,7 @@ from ckil.bench import paper
 from ckil.bench import stats as st
 from ckil.bench.store import read_rows
 from ckil.errors import FormatError
+from ckil.fileio import save_figure
 
 __all__ = [
     "PROTOCOL_EPISODES",
@@ -462,8 +463,10 @@ def _plot_aggregate(g: _Group, agg: dict[Any, Any], path: Path) -> None:
 
 def _save(fig: Any, path: Path) -> None:
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    _plt().close(fig)
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        _plt().close(fig)
 
 
 # ------------------------------------------------------------------------ profiles
@@ -519,8 +522,10 @@ def _plot_profiles(g: _Group, rng: np.random.Generator, reps: int, path: Path) -
     fig.legend(handles, labels, fontsize=7, loc="center right", framealpha=0.85)
     fig.suptitle(f"Performance profiles · {g.title} · band: 95% CI", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1 - 1.9 / (3.2 * len(g.taus) + 1.8), 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
 
 
 # -------------------------------------------------------- probability of improvement

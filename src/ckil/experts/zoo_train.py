@@ -499,7 +499,9 @@ def train_expert(
     }
     out.mkdir(parents=True, exist_ok=True)
     policy.save(out / f"{env_id}.safetensors")
-    (out / f"{env_id}.json").write_text(json.dumps(card, indent=2) + "\n")
+    from ckil.fileio import atomic_write_text
+
+    atomic_write_text(out / f"{env_id}.json", json.dumps(card, indent=2) + "\n")
     log(
         f"{env_id}: {ev.mean:.2f} ± {ev.std:.2f} over {ev.n_episodes} episodes, mean length "
         f"{np.mean(ev.lengths):.1f} -> {out / (env_id + '.safetensors')}"
