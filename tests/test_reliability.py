@@ -255,8 +255,11 @@ def test_version_1_files_without_a_checksum_still_load_but_are_checked(tmp_path,
 def test_shipped_zoo_experts_load_with_their_checks():
     from ckil.experts.zoo import zoo_file
 
+    from ckil.policies import read_policy_header
+
     for env in ("CartPole-v1", "Acrobot-v1", "LunarLander-v3"):
         assert load_policy(zoo_file(env)).n_actions >= 2
+        assert len(read_policy_header(zoo_file(env))["tensors_sha256"]) == 64
 
 
 # ------------------------------------------------------------------------ arguments

@@ -96,7 +96,7 @@ def load_result_rows(path: str | Path) -> list[dict[str, Any]]:
     try:
         return read_rows(path)
     except FormatError as e:
-        if "not a ckil results row" not in str(e):
+        if "not a ckil results" not in str(e):  # "... results file" (or row, before)
             raise
     return _study_rows(Path(path))
 
