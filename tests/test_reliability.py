@@ -254,7 +254,6 @@ def test_version_1_files_without_a_checksum_still_load_but_are_checked(tmp_path,
 
 def test_shipped_zoo_experts_load_with_their_checks():
     from ckil.experts.zoo import zoo_file
-
     from ckil.policies import read_policy_header
 
     for env in ("CartPole-v1", "Acrobot-v1", "LunarLander-v3"):
