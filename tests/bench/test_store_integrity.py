@@ -225,13 +225,18 @@ def test_two_concurrent_sweeps_never_duplicate_runs(bench_env):
         "OMP_NUM_THREADS": "1",
     }
     results = bench_env / "r.jsonl"
+    # The resume test's sweep, with runs long enough (2000 updates each) that the first
+    # sweep is still running when the second one starts.
+    cfg = bench_env / "long.toml"
+    cfg.write_text((HERE / "resume.toml").read_text().replace("steps = 300", "steps = 2000"))
+    assert "steps = 2000" in cfg.read_text()
     cmd = [
         sys.executable,
         "-m",
         "ckil",
         "bench",
         "--config",
-        str(HERE / "resume.toml"),
+        str(cfg),
         "--results",
         str(results),
         "--no-progress",
@@ -244,13 +249,15 @@ def test_two_concurrent_sweeps_never_duplicate_runs(bench_env):
             assert time.time() < deadline
             time.sleep(0.05)
         second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-        assert first.wait(timeout=300) == 0
+        running = first.poll() is None
+        assert first.wait(timeout=600) == 0
     finally:
         if first.poll() is None:
             first.kill()
         if first.stderr:
             first.stderr.close()
-    assert second.returncode == 2
+    assert running, "the first sweep ended before the second started; the test proves nothing"
+    assert second.returncode == 2, second.stdout + second.stderr
     assert second.stderr.count("\n") == 1 and f"in use by PID {first.pid}" in second.stderr
     ids = [r["run_id"] for r in read_rows(results) if r["type"] == "run"]
     assert len(ids) == 4 and len(set(ids)) == 4

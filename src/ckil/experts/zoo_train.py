@@ -182,10 +182,10 @@ def save_checkpoint(
     wall_seconds]`` of every training call so far (the card reports them)."""
     import torch
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(_checkpoint_state(model, cfg, seed, segments), tmp)
-    os.replace(tmp, path)
+    from ckil.fileio import atomic_write
+
+    with atomic_write(path, "wb") as f:
+        torch.save(_checkpoint_state(model, cfg, seed, segments), f)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
