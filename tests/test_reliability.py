@@ -85,6 +85,21 @@ def test_empty_and_truncated_npz(tmp_path, demo, capsys):
         assert str(f) in cli_error(capsys, "info", str(f))
 
 
+@pytest.mark.parametrize("flag", [0x01, 0x20])  # "encrypted", "compressed patched data"
+def test_corrupt_zip_flags_are_format_errors(tmp_path, demo, flag):
+    blob = bytearray(demo.read_bytes())
+    assert blob[:4] == b"PK\x03\x04"
+    blob[6] |= flag  # general-purpose flags of the first member's local header
+    for i in range(len(blob) - 4):  # ... and of its central-directory entry
+        if blob[i : i + 4] == b"PK\x01\x02":
+            blob[i + 8] |= flag
+            break
+    bad = tmp_path / "flags.npz"
+    bad.write_bytes(bytes(blob))
+    with pytest.raises(FormatError):
+        load_dataset(bad)
+
+
 def test_garbage_file_is_not_a_ckil_dataset_and_no_allow_pickle_advice(tmp_path, capsys):
     g = tmp_path / "g.npz"
     g.write_bytes(b"\x80\x04garbage that numpy would take for a pickle")

@@ -381,3 +381,24 @@ def test_load_config_of_any_text_loads_or_raises_ckil_error(tmp_path, text):
     except CkilError:
         return
     tomllib.loads(text)  # only a valid TOML document can have parsed
+
+
+@SETTINGS
+@given(blob=st.binary(max_size=64))
+def test_load_config_of_any_bytes_loads_or_raises_ckil_error(tmp_path, blob):
+    from ckil.bench.config import load_config
+
+    path = tmp_path / "c.toml"
+    path.write_bytes(blob)
+    try:
+        load_config(path)
+    except CkilError:
+        return
+
+
+def test_load_config_of_a_directory_is_a_config_error(tmp_path):
+    from ckil.bench.config import load_config
+    from ckil.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path)

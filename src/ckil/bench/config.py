@@ -506,9 +506,11 @@ def load_config(path: str | Path) -> SweepConfig:
     if not path.exists():
         raise FileNotFoundError(f"config file not found: {path}")
     try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path}: not valid TOML ({err})") from None
+    except OSError as err:  # a directory, unreadable
+        raise ConfigError(f"{path}: cannot read the config ({err.strerror or err})") from None
     return parse_config(raw, str(path))
 
 

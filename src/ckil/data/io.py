@@ -27,6 +27,7 @@ naming the file and the problem. Saving is atomic (:mod:`ckil.fileio`).
 from __future__ import annotations
 
 import json
+import lzma
 import os
 import zipfile
 import zlib
@@ -46,6 +47,24 @@ MAX_DATASET_BYTES = 8 * 2**30
 (8 GiB); a bigger (or bigger-claiming) file is refused before anything is allocated."""
 
 __all__ = ["FORMAT_VERSION", "MAX_DATASET_BYTES", "load_dataset", "save_dataset"]
+
+# What zipfile and numpy raise on a corrupt archive or member (zipfile raises
+# NotImplementedError for unknown compression and RuntimeError for "encrypted" flag bits).
+_READ_ERRORS = (
+    ValueError,
+    OSError,
+    EOFError,
+    KeyError,
+    SyntaxError,
+    TypeError,
+    RecursionError,
+    NotImplementedError,
+    RuntimeError,
+    zipfile.BadZipFile,
+    zipfile.LargeZipFile,
+    zlib.error,
+    lzma.LZMAError,
+)
 
 _REQUIRED = ("observations", "actions", "episode_lengths", "terminated", "truncated", "metadata")
 
@@ -93,7 +112,7 @@ def _check_members(path: Path) -> None:
     safely: object arrays, and shapes larger than the member or the size limit."""
     try:
         zf = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
+    except _READ_ERRORS:
         raise FormatError(f"{path} is not a ckil .npz dataset (not a zip archive)") from None
     total = 0
     with zf:
@@ -110,7 +129,7 @@ def _check_members(path: Path) -> None:
                         shape, _, dtype = np.lib.format.read_array_header_2_0(f)
                     else:
                         raise ValueError(f"npy version {version}")
-            except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, SyntaxError):
+            except _READ_ERRORS:
                 raise _not_ours(path, f"member {name!r} is not a readable .npy array") from None
             if dtype.hasobject:
                 raise _not_ours(path, f"{name[:-4]!r} is an object (pickled) array")
@@ -135,7 +154,7 @@ def _read_arrays(path: Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as err:
+    except _READ_ERRORS as err:
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise FormatError(f"{path}: cannot read the archive ({msg})") from None
 
