@@ -67,6 +67,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         explain_with=tuple(args.explain_with or ()),
         bootstrap_seed=args.bootstrap_seed,
     )
+    for n in res.get("notices", []):
+        print(f"notice: {n}", file=sys.stderr)
     if args.json:
         print(json.dumps(res))
     else:

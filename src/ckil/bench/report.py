@@ -233,7 +233,8 @@ def write_report(
         raise CkilError(
             f"bootstrap seed must be >= 0 and resamples >= 1, got {bootstrap_seed} and {bootstrap_reps}"
         )
-    rows = read_rows(results)
+    notices: list[str] = []  # e.g. a partial last line of a sweep still being written
+    rows = read_rows(results, notices)
     all_runs = [r for r in rows if r["type"] == "run"]
     if not all_runs:
         raise CkilError(f"{results}: no finished runs to report")
@@ -378,6 +379,7 @@ def write_report(
         "n_runs": len(ok),
         "n_failed": len(failed),
         "replaced_rows": replaced,
+        "notices": notices,
     }
 
 
