@@ -31,9 +31,16 @@ ROOT = Path(__file__).resolve().parents[1]
 VARIANTS: dict[str, tuple[str, str | None, dict[str, Any]]] = {
     "bc": ("bc", "paper", {}),
     "ckil_paper": ("ckil", "paper", {}),
+    # The second literal reading: the paper preset with the normalising constants dropped;
+    # and both with h read as a standard deviation (H = h^2 I).
+    "ckil_paper_unnorm": ("ckil", "paper_unnormalized", {}),
+    "ckil_paper_sd": ("ckil", "paper_sd", {}),
+    "ckil_paper_sd_unnorm": ("ckil", "paper_sd_unnormalized", {}),
+    # Today's default: the scale of the rule's h1 chosen on held-out demonstration episodes.
     "ckil_default": ("ckil", None, {}),
-    # The default before the study: the bandwidth rule's h1 unscaled.
-    "ckil_scale1": ("ckil", None, {"bandwidth_scale": 1.0}),
+    # Fixed scales: the rule's h1 unscaled, and the earlier default 0.1 (chosen on returns).
+    "ckil_scale1": ("ckil", None, {"scale_rule": "fixed", "bandwidth_scale": 1.0}),
+    "ckil_scale01": ("ckil", None, {"scale_rule": "fixed", "bandwidth_scale": 0.1}),
 }
 ENVS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
 
@@ -112,7 +119,8 @@ def key(row: dict[str, Any]) -> tuple[Any, ...]:
 
 
 def load_rows(path: Path) -> list[dict[str, Any]]:
-    """Rows of a results file. (Rows written before the default's ``bandwidth_scale`` became
+    """Rows of a results file. (Rows written while the default was the fixed scale 0.1, before
+    ``scale_rule`` existed, read as ``ckil_scale01``. Rows written before that default became
     0.1 were relabelled once by the configuration they ran: ``ckil_default`` at scale 1.0 is
     ``ckil_scale1``, the old ``ckil_cv_x0.1`` at scale 0.1 is today's ``ckil_default``; each
     row's ``config`` records what actually ran.)"""
@@ -120,9 +128,13 @@ def load_rows(path: Path) -> list[dict[str, Any]]:
     if path.exists():
         for line in path.read_text().splitlines():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut by a kill; it is rerun
+            if row.get("variant") == "ckil_default" and "scale_rule" not in row.get("config", {}):
+                # Written while the default was the fixed scale 0.1 (before scale_rule).
+                row["variant"] = "ckil_scale01"
+            rows.append(row)
     return rows
 
 

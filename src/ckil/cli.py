@@ -80,14 +80,16 @@ def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
 def _parse_field_value(f: dataclasses.Field[Any]) -> Callable[[str], Any]:
     default = f.default
     if isinstance(default, tuple):
+        floats = bool(default) and all(isinstance(x, float) for x in default)
+        conv, what = (float, "numbers") if floats else (int, "integers")
 
         def parse_tuple(s: str) -> tuple[Any, ...]:
             parts = [p for p in s.replace(" ", "").split(",") if p]
             try:
-                return tuple(int(p) for p in parts)
+                return tuple(conv(p) for p in parts)
             except ValueError:
                 raise argparse.ArgumentTypeError(
-                    f"expected a comma-separated list of integers, got {s!r}"
+                    f"expected a comma-separated list of {what}, got {s!r}"
                 ) from None
 
         return parse_tuple

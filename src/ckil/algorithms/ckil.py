@@ -45,14 +45,25 @@ Open choices of the paper (ckil-notes section 2), each a config option:
     ``paper`` (Table 1, by environment and tau; needs data from a paper environment),
     ``scott`` / ``silverman`` (rules of thumb for the states the estimator sees),
     ``cv`` (held-out log-likelihood of T-hat over a grid), or ``auto`` (``cv`` in exact mode
-    with at least 50 tuples, else ``scott``). ``bandwidth_scale`` multiplies the rule's h1;
-    its default 0.1 is measured, not derived: the rules pick the bandwidth that is best for
-    *estimating T-hat*, and the policy learnt from the balance equation was better with a
-    ten times smaller h1 (sharper action labels) in the CKIL study
-    (docs/results/ckil_study.md: ``ckil_default`` against ``ckil_scale1``, which differ only
-    in this option). ``h1``/``h2``/``h3`` override any rule and are not scaled. Bandwidths
-    are the diagonal of H = h I, i.e. variances. In minibatch mode the rules use the batch
-    size as n.
+    with at least 50 tuples, else ``scott``). ``h1``/``h2``/``h3`` override any rule and are
+    not scaled. In minibatch mode the rules use the batch size as n.
+``bandwidth_reading``
+    how the paper's h is read: ``variance`` (H = h I, the diagonal of H; default) or ``std``
+    (H = h^2 I, h the kernel's standard deviation). Both are literal readings of "H = h I" with
+    "h the bandwidth". ``std`` squares Table 1's h1 and explicit h1/h2/h3 before the kernels;
+    the default h3 rule h3 = h1^((m+1)/m) then holds in either reading. Rules of thumb and
+    cross-validation compute variances themselves, so ``std`` is refused with them.
+``scale_rule`` / ``bandwidth_scale`` / ``scale_grid`` / ``validation_fraction``
+    the rule's h1 is multiplied by a scale. The rules pick the bandwidth that is best for
+    *estimating T-hat*, not for the policy learnt from the balance equation, so by default
+    (``scale_rule = "validation"``) the scale is chosen from the demonstrations alone:
+    :func:`select_bandwidth_scale` holds out a ``validation_fraction`` of the demonstration
+    episodes (with a single episode: its last ``validation_fraction`` of steps), fits CKIL
+    with each scale of ``scale_grid`` on the rest, and keeps the scale whose policy has the
+    lowest held-out Brier score on the expert's actions (ties go to the larger scale, i.e.
+    the smoother estimate); CKIL is then refitted on all the data with it. No environment
+    and no return is used; the selection is deterministic given ``seed``. ``scale_rule =
+    "fixed"`` uses ``bandwidth_scale`` as given (the paper presets: 1.0).
 ``loss_weighting``
     ``sum`` (equation (6) literally: sums over j, i and the balance states), ``mean``
     (equation (8) with empirical probability measures mu and nu: the balance term averaged
@@ -86,7 +97,7 @@ from ckil.algorithms.base import Learner, TrainingLog, batch_indices, obs_stats,
 from ckil.data.transitions import Transitions
 from ckil.density.bandwidth import paper_h1, rule_of_thumb, select_bandwidth_cv
 from ckil.density.ckde import BalanceStatistics, ConditionalKDE
-from ckil.errors import ConfigError, DataError
+from ckil.errors import CkilError, ConfigError, DataError
 from ckil.policies import MLPPolicy
 
 logger = logging.getLogger("ckil")
@@ -115,8 +126,31 @@ class CKILConfig:
     )
     normalize_kernels: bool = option(True, "keep the Gaussian kernels' normalising constants")
     bandwidth: str = option("auto", "bandwidth rule for h1", choices=BANDWIDTH_RULES)
+    bandwidth_reading: str = option(
+        "variance",
+        "h is the variance (H = h I) or the standard deviation (H = h^2 I) of the kernels",
+        choices=("variance", "std"),
+    )
+    scale_rule: str = option(
+        "validation",
+        "multiplier on the rule's h1: chosen on held-out demonstration episodes, or fixed",
+        choices=("validation", "fixed"),
+    )
     bandwidth_scale: float = option(
-        0.1, "multiplier on the rule's h1 (not on an explicit h1)", low=0, low_open=True
+        1.0,
+        "scale_rule fixed: multiplier on the rule's h1 (not on an explicit h1)",
+        low=0,
+        low_open=True,
+    )
+    scale_grid: tuple[float, ...] = option(
+        (1.0, 0.3, 0.1, 0.03, 0.01), "scale_rule validation: the scales tried"
+    )
+    validation_fraction: float = option(
+        0.2,
+        "scale_rule validation: fraction of the episodes (of one episode's steps) held out",
+        low=0,
+        high=0.5,
+        low_open=True,
     )
     h1: float | None = option(None, "bandwidth (variance) of K1 on (s', a'); overrides the rule")
     h2: float | None = option(None, "bandwidth of K2 on (s, a); default h1")
@@ -161,6 +195,19 @@ class CKILConfig:
                 or v <= 0
             ):
                 raise ConfigError(f"ckil: option '{name}' must be a positive bandwidth, got {v!r}")
+        grid = self.scale_grid
+        if not grid or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+            for v in grid
+        ):
+            raise ConfigError(
+                f"ckil: option 'scale_grid' must be a non-empty list of positive numbers, got {grid!r}"
+            )
+        if self.bandwidth_reading == "std" and self.h1 is None and self.bandwidth not in ("paper",):
+            raise ConfigError(
+                "ckil: bandwidth_reading 'std' applies to the paper's Table 1 or an explicit h1; "
+                f"the {self.bandwidth!r} rule already returns a variance"
+            )
         if self.mode == "minibatch" and self.batch_size < 2:
             raise ConfigError("ckil: minibatch mode needs batch_size >= 2")
 
@@ -174,9 +221,26 @@ PAPER_PRESET: dict[str, Any] = {
     "balance_points": "observed",
     "normalize_kernels": True,
     "bandwidth": "paper",
+    "bandwidth_reading": "variance",
+    "scale_rule": "fixed",
     "bandwidth_scale": 1.0,
     "loss_weighting": "sum",
     "batch_size": 64,
+}
+
+# The paper's h3 = h1^((m+1)/m) exists to cancel the |H|^(-1/2) factors of K1 and K3, so
+# dropping the normalising constants altogether is just as literal a reading as keeping them
+# (kept, P-hat / T-hat is about (2 pi)^(-1/2) at data points; dropped, about 1). Either can
+# be combined with h read as a standard deviation (H = h^2 I).
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": PAPER_PRESET,
+    "paper_unnormalized": {**PAPER_PRESET, "normalize_kernels": False},
+    "paper_sd": {**PAPER_PRESET, "bandwidth_reading": "std"},
+    "paper_sd_unnormalized": {
+        **PAPER_PRESET,
+        "bandwidth_reading": "std",
+        "normalize_kernels": False,
+    },
 }
 
 
@@ -231,7 +295,7 @@ def _to_torch(
 class CKIL(Learner):
     name = "ckil"
     Config = CKILConfig
-    presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": PAPER_PRESET}
+    presets: ClassVar[dict[str, dict[str, Any]]] = PRESETS
 
     # ---------------------------------------------------------- standardise
     def standardized(self, q: Transitions) -> tuple[Transitions, np.ndarray, np.ndarray]:
@@ -254,8 +318,8 @@ class CKIL(Learner):
         return z, mean, std
 
     # -------------------------------------------------------------- bandwidth
-    def _bandwidths(self, z: Transitions, n_est: int) -> dict[str, Any]:
-        """h1, h2, h3 and how h1 was chosen."""
+    def _bandwidths(self, z: Transitions, n_est: int, scale: float) -> dict[str, Any]:
+        """h1, h2, h3 (variances) and how h1 was chosen."""
         c: CKILConfig = self.config
         m = z.obs_dim
         rule = c.bandwidth
@@ -282,9 +346,14 @@ class CKIL(Learner):
                 seed=c.seed,
             )
             source = f"likelihood cross-validation {details}"
+        h2, h3 = c.h2, c.h3
+        if c.bandwidth_reading == "std":
+            h1, source = h1 * h1, f"({source}) squared: h read as a standard deviation"
+            h2 = None if h2 is None else h2 * h2
+            h3 = None if h3 is None else h3 * h3
         if c.h1 is None:
-            h1 *= c.bandwidth_scale
-        return {"h1": h1, "h2": c.h2, "h3": c.h3, "source": source}
+            h1 *= scale
+        return {"h1": h1, "h2": h2, "h3": h3, "scale": scale, "source": source}
 
     def _kde(self, bw: dict[str, Any]) -> ConditionalKDE:
         c: CKILConfig = self.config
@@ -326,7 +395,11 @@ class CKIL(Learner):
         opt = torch.optim.Adam(policy.net.parameters(), lr=c.lr)
         log = TrainingLog()
         n_est = len(z) if c.mode == "exact" else min(c.batch_size, len(z))
-        bw = self._bandwidths(z, n_est)
+        scale = c.bandwidth_scale
+        if c.scale_rule == "validation" and c.h1 is None:
+            scale, selection = select_bandwidth_scale(c, data)
+            log.info["scale_selection"] = selection
+        bw = self._bandwidths(z, n_est, scale)
         log.info.update({"bandwidth": bw, "n_tuples": len(z), "mode": c.mode})
         logger.info("ckil: %d tuples, h1=%.4g from %s", len(z), bw["h1"], bw["source"])
 
@@ -420,3 +493,82 @@ class CKIL(Learner):
             q[3],
             q[4],
         )
+
+
+def validation_split(
+    data: Transitions, fraction: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(train, validation) boolean masks over ``data``'s transitions, by whole episodes.
+
+    ``round(fraction * E)`` episodes (at least one) drawn with ``seed`` are held out; with a
+    single episode the held-out part is its last ``fraction`` of steps (a contiguous block,
+    so that no held-out state sits between two training states of the same trajectory)."""
+    episodes = np.unique(data.episode)
+    if episodes.size >= 2:
+        n_val = min(episodes.size - 1, max(1, round(fraction * episodes.size)))
+        held = np.random.default_rng(seed).permutation(episodes)[:n_val]
+        val = np.isin(data.episode, held)
+    else:
+        t = data.timestep
+        cut = np.quantile(t, 1.0 - fraction)
+        val = t > cut
+    return ~val, val
+
+
+def select_bandwidth_scale(config: CKILConfig, data: Transitions) -> tuple[float, dict[str, Any]]:
+    """Choose the multiplier of the rule's h1 from the demonstrations alone.
+
+    Fits CKIL (``config`` with ``scale_rule = "fixed"``) for each scale of
+    ``config.scale_grid`` on the training part of :func:`validation_split` and scores each
+    policy on the held-out transitions by the Brier score
+    ``mean_s sum_a (pi(a | s) - 1[a = a_E(s)])^2`` (a proper scoring rule, bounded, and the
+    loss family CKIL itself minimises). Returns the best scale (the first, i.e. largest, on
+    ties) and the details. Uses no environment; deterministic given ``config.seed``.
+    Too little data to split (fewer than 2 tuples with a next action on either side)
+    falls back to the first scale of the grid, and says so."""
+    grid = sorted({float(v) for v in config.scale_grid}, reverse=True)
+    train, val = validation_split(data, config.validation_fraction, config.seed)
+    q_train = data.select(train).quadruples()
+    info: dict[str, Any] = {
+        "grid": grid,
+        "n_train": int(train.sum()),
+        "n_validation": int(val.sum()),
+        "score": "brier",
+    }
+    if len(q_train) < 2 or val.sum() < 1 or len(data.select(val).quadruples()) < 1:
+        info.update({"chosen": grid[0], "fallback": "too little data to hold any out"})
+        return grid[0], info
+    xs, ys = data.states[val], data.actions[val]
+    onehot = np.eye(data.n_actions)[ys]
+    briers, logliks = [], []
+    # The rule's h1 (e.g. cross-validation of T-hat) for the training part, computed once.
+    base_learner = CKIL(dataclasses.replace(config, scale_rule="fixed", bandwidth_scale=1.0))
+    z_train = base_learner.standardized(q_train)[0]
+    n_est = len(z_train) if config.mode == "exact" else min(config.batch_size, len(z_train))
+    base = base_learner._bandwidths(z_train, n_est, 1.0)
+    info["h1_rule"] = base["h1"]
+    for scale in grid:
+        sub = dataclasses.replace(
+            config,
+            scale_rule="fixed",
+            bandwidth_reading="variance",
+            h1=base["h1"] * scale,
+            h2=base["h2"],
+            h3=base["h3"],
+        )
+        try:
+            policy = CKIL(sub).fit(data.select(train)).policy
+        except CkilError as err:  # e.g. T-hat vanishing everywhere at a tiny scale
+            logger.info("ckil: scale %.3g failed on the training split: %s", scale, err)
+            briers.append(math.inf)
+            logliks.append(-math.inf)
+            continue
+        p = np.asarray(policy.action_probabilities(xs), np.float64)
+        briers.append(float(((p - onehot) ** 2).sum(axis=1).mean()))
+        logliks.append(float(np.log(np.maximum(p[np.arange(len(ys)), ys], 1e-12)).mean()))
+    best = int(np.argmin(briers))  # argmin returns the first minimum: the larger scale
+    info.update({"brier": briers, "loglik": logliks, "chosen": grid[best]})
+    logger.info(
+        "ckil: bandwidth scale %.3g chosen on held-out episodes (Brier %s)", grid[best], briers
+    )
+    return grid[best], info

@@ -13,9 +13,13 @@ Networks
   uses 256. The default follows the paper (it is also ~4x cheaper on CPU: about 6 ms against
   25 ms per update, measured on the shared 1-core machine); the ``reference_code`` preset
   sets 2 x 256. The paper also mentions two more 64-unit layers after the action is merged
-  into ν; ckil's ν takes the action at its input, as the reference code does. Its action enters ν as a Gumbel-softmax relaxed one-hot
-  (``gumbel_temperature``, default 1.0, the ``torch.nn.functional.gumbel_softmax``
-  default; no straight-through estimator), so that the actor's gradient flows through ν.
+  into ν; ckil's ν takes the action at its input, as the reference code does.
+* The actor's action enters ν as a straight-through Gumbel-softmax sample (``gumbel_hard``,
+  default true): the forward value is an exact one-hot, like the expert's actions, and the
+  gradient is that of the relaxed sample (temperature ``gumbel_temperature``, default 1.0,
+  the ``torch.nn.functional.gumbel_softmax`` default). With the relaxed (soft) sample alone
+  (``gumbel_hard = false``) ν could tell the actor's inputs from the expert's by how peaked
+  the action vector is, and learn that instead of the states' values.
 
 Loss (replay regularisation 0; see :func:`valuedice_objective`)
 -------------------------------------------------------------
@@ -71,7 +75,13 @@ from ckil.algorithms.base import Learner, TrainingLog, batch_indices, obs_stats,
 from ckil.data.transitions import Transitions
 from ckil.policies import MLPPolicy, build_mlp
 
-__all__ = ["ValueDICE", "ValueDICEConfig", "orthogonal_regularization", "valuedice_objective"]
+__all__ = [
+    "ValueDICE",
+    "ValueDICEConfig",
+    "actor_action_vector",
+    "orthogonal_regularization",
+    "valuedice_objective",
+]
 
 
 @dataclass(frozen=True)
@@ -85,6 +95,9 @@ class ValueDICEConfig:
     steps: int = option(10_000, "number of gradient updates", low=1)
     gumbel_temperature: float = option(
         1.0, "temperature of the Gumbel-softmax relaxed actor action", low=0, low_open=True
+    )
+    gumbel_hard: bool = option(
+        True, "feed ν a straight-through one-hot sample of the actor's action (not the soft one)"
     )
     grad_penalty: float = option(10.0, "coefficient of ν's gradient penalty", low=0)
     grad_penalty_mode: str = option(
@@ -107,6 +120,17 @@ def valuedice_objective(nu_expert: Any, nu_next: Any, nu_init: Any, gamma: float
     diff = nu_expert - gamma * nu_next
     nonlinear = torch.logsumexp(diff, dim=0) - math.log(diff.shape[0])
     return nonlinear - (1.0 - gamma) * nu_init.mean()
+
+
+def actor_action_vector(logits: Any, temperature: float, hard: bool) -> Any:
+    """The actor's action as ν sees it: a Gumbel-softmax sample of ``softmax(logits)``.
+
+    ``hard``: straight-through, i.e. the forward value is the one-hot of the sampled action
+    (indistinguishable in form from an expert action) and the gradient is the relaxed
+    sample's. Otherwise the relaxed sample itself."""
+    import torch.nn.functional as F
+
+    return F.gumbel_softmax(logits, tau=temperature, hard=hard)
 
 
 def orthogonal_regularization(layers: list[Any], coef: float) -> Any:
@@ -188,7 +212,7 @@ class ValueDICE(Learner):
         n_rows = s_t.shape[0]
 
         def relaxed(s: Any) -> Any:
-            return F.gumbel_softmax(actor.logits_t(s), tau=c.gumbel_temperature, hard=False)
+            return actor_action_vector(actor.logits_t(s), c.gumbel_temperature, c.gumbel_hard)
 
         def step(t: int) -> dict[str, float]:
             idx = torch.as_tensor(batch_indices(rng, n_rows, c.batch_size))
