@@ -18,6 +18,7 @@ directly also skips the vector env's per-step info merging.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -27,10 +28,12 @@ from ckil.envs.registry import make_env, resolve_env_id
 from ckil.errors import CkilError
 
 __all__ = [
+    "KL_FLOOR",
     "EvalResult",
     "empirical_kl",
     "evaluate",
     "evaluate_sequential",
+    "held_out_states",
     "random_return",
     "rollout",
 ]
@@ -365,15 +368,50 @@ def random_return(
     return EvalResult(env_id, variant, int(seed), r, ln)
 
 
-def empirical_kl(expert: Any, policy: Any, states: np.ndarray) -> float:
-    """Mean over ``states`` of KL(expert(. | s) || policy(. | s)), in nats.
+KL_FLOOR = 1e-3
 
-    The paper's Appendix C metric: ``states`` are the states visited by the expert (for
-    example all observations of held-out expert episodes). Policy probabilities are floored
-    at 1e-12 so a learner that rules out an action the expert takes gives a large, finite KL.
-    """
+
+def empirical_kl(expert: Any, policy: Any, states: np.ndarray, floor: float = KL_FLOOR) -> float:
+    """Mean over ``states`` of KL(expert(. | s) || policy(. | s)), in nats: the one KL of ckil.
+
+    The paper's Appendix C metric. ``states`` should be states the expert visits that the
+    learner did *not* train on (:func:`held_out_states`); on the training states the number
+    is in-sample.
+
+    The floor: the learner's probabilities are clipped below at ``floor`` and renormalised
+    (so they stay a distribution) before the log; a policy whose probabilities are all at
+    least ``floor`` is scored exactly. A learner that rules out an action the expert takes
+    with probability p then pays about ``p ln(p / floor)`` nats for it instead of an
+    unbounded amount. With the default ``floor = 1e-3`` and MountainCar's epsilon = 0.05
+    expert (p = 1/60 per non-greedy action) that is 0.047 nats per ruled-out action, against
+    0.39 nats with a 1e-12 clip: the metric then measures where the learner puts its mass,
+    not how far below 1e-3 it pushed an unlikely action. ``floor = 0`` gives the raw KL
+    (infinite where q = 0 < p)."""
+    if not 0.0 <= floor < 0.5:
+        raise ValueError(f"KL floor must be in [0, 0.5), got {floor}")
     p = np.asarray(expert.action_probabilities(states), np.float64)
-    q = np.maximum(np.asarray(policy.action_probabilities(states), np.float64), 1e-12)
+    q = np.asarray(policy.action_probabilities(states), np.float64)
+    if p.shape != q.shape:
+        raise ValueError(f"expert and policy probabilities differ in shape: {p.shape} vs {q.shape}")
+    if floor > 0:
+        q = np.maximum(q, floor)
+        q = q / q.sum(axis=1, keepdims=True)
     with np.errstate(divide="ignore", invalid="ignore"):
         terms = np.where(p > 0, p * (np.log(p) - np.log(q)), 0.0)
     return float(terms.sum(axis=1).mean())
+
+
+def held_out_states(
+    pool: Any, exclude: Sequence[int], n_episodes: int = 100, seed: int = 0
+) -> np.ndarray:
+    """Observations of up to ``n_episodes`` episodes of ``pool`` (a Dataset) that are not in
+    ``exclude`` (the training draw), drawn with ``default_rng(seed)``, every observation of
+    each (the states the expert visits, counted with multiplicity).
+
+    Raises ``ValueError`` when every episode of the pool is excluded."""
+    excluded = set(int(i) for i in exclude)
+    free = np.array([i for i in range(len(pool.episodes)) if i not in excluded], dtype=np.int64)
+    if free.size == 0:
+        raise ValueError("no held-out episode: every episode of the pool was used for training")
+    pick = np.random.default_rng(seed).permutation(free)[: max(1, n_episodes)]
+    return np.concatenate([pool.episodes[int(i)].observations for i in np.sort(pick)])

@@ -17,13 +17,15 @@ then its row, fsynced, the moment the run comes back. A run that raises is recor
 ``failed`` row with the one-line reason (it does not stop the sweep); rerunning skips it
 unless ``retry_failed`` is set.
 
-MountainCar metric (a choice where the spec is silent): for MountainCar-v0 every run also
-records ``metrics.kl``, the empirical KL divergence KL(expert || learner) averaged over the
-states of the run's training data (the visited states, counted with multiplicity). The
-expert's action probabilities are the heuristic's one-hot choice mixed with the pool's
-epsilon (``(1 - eps) * onehot + eps / n_actions``, exactly how the data were generated);
-the learner's probabilities are clipped below at 1e-12. It is computed for any policy
-(tabular or not), so BC's curve can sit beside CKIL's as in the paper's Figure 2.
+MountainCar metric: for MountainCar-v0 every run also records ``metrics.kl``, the
+empirical KL divergence KL(expert || learner) of :func:`ckil.evaluation.empirical_kl` (the
+one KL of ckil, with its documented floor), averaged over the states of up to 100 pool
+episodes that the run did *not* train on (:func:`ckil.evaluation.held_out_states`, drawn
+with the run's data seed), so it is out of sample. The expert's action probabilities are
+the heuristic's one-hot choice mixed with the pool's epsilon
+(:class:`ckil.policies.EpsilonPerturbed`, exactly how the data were generated). It is
+computed for any policy (tabular or not), so BC's curve can sit beside CKIL's as in the
+paper's Figure 2.
 """
 
 from __future__ import annotations
@@ -92,17 +94,14 @@ def _init_worker(threads: int) -> None:
 
 
 def mountaincar_kl(policy: Any, states: np.ndarray, epsilon: float) -> float:
-    """Mean over ``states`` of KL(expert || policy); see the module docstring."""
+    """KL(expert || policy) over ``states`` against the epsilon-perturbed MountainCar
+    heuristic, through :func:`ckil.evaluation.empirical_kl`."""
+    from ckil.evaluation import empirical_kl
     from ckil.experts.heuristics import HeuristicExpert
+    from ckil.policies import EpsilonPerturbed
 
-    expert = HeuristicExpert("MountainCar-v0")
-    n = expert.n_actions
-    p = (1.0 - epsilon) * expert.action_probabilities(states) + epsilon / n
-    q = np.clip(np.asarray(policy.action_probabilities(states), np.float64), 1e-12, None)
-    q = q / q.sum(axis=1, keepdims=True)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        terms = np.where(p > 0, p * (np.log(p) - np.log(q)), 0.0)
-    return float(terms.sum(axis=1).mean())
+    expert = EpsilonPerturbed(HeuristicExpert("MountainCar-v0"), epsilon)
+    return empirical_kl(expert, policy, states)
 
 
 # ------------------------------------------------------------------------- one run
@@ -208,7 +207,11 @@ def _train_and_evaluate(
     }
     metrics: dict[str, Any] = {}
     if spec.env_id == "MountainCar-v0":
-        metrics["kl"] = mountaincar_kl(fit.policy, trans.states, float(p["epsilon"]))
+        from ckil.evaluation import held_out_states
+
+        held = held_out_states(pool, idx, n_episodes=100, seed=spec.data_seed)
+        metrics["kl"] = mountaincar_kl(fit.policy, held, float(p["epsilon"]))
+        metrics["kl_states"] = {"held_out_episodes": min(100, len(pool.episodes) - len(idx))}
         metrics["tabular"] = isinstance(fit.policy, TabularPolicy)
     row["metrics"] = metrics
     if not save_policy:

@@ -5,13 +5,17 @@ Variants
 ``"normal"``
     The unmodified Gymnasium environment.
 ``"start_shift"`` (LunarLander-v3 only; the paper's Table 2)
-    After Gymnasium's own reset (which spawns the lander at the top centre and applies a
-    random initial push), the lander body and both legs are translated rigidly to the
-    top-left: x = ``START_SHIFT_X`` (in Box2D world units, where the viewport spans 0..20 and
-    the helipad is at 10), height unchanged. Velocities, the random push and the terrain are
-    kept. The observation returned by ``reset`` is then recomputed by one no-op frame, so the
-    first observation is consistent with the moved body. The lander therefore starts at
-    observation x ≈ -0.6 instead of 0.
+    After Gymnasium's own reset (which spawns the lander at the top centre, x = 10 in Box2D
+    world units where the viewport spans 0..20, and applies a random initial push), the
+    lander body and both legs are translated rigidly to x = ``START_SHIFT_X``, height
+    unchanged. Velocities, the random push and the terrain are kept. No environment step is
+    spent: a pure translation changes only the x coordinate of the observation, so the
+    returned observation is the reset's with ``obs[0]`` moved by ``dx / (W / 2)`` (W = 20),
+    exactly what the environment computes from the moved body. The paper says only "near
+    the top-left corner", "drawing inspiration from" IQ-Learn; IQ-Learn's reference code
+    (Div99/IQ-Learn) has no shifted LunarLander (its only shifted environments are the
+    PointMaze left/right pair), so the shift is a parameter (``start_shift_x`` of
+    :func:`make_env`) and its default is justified in docs/benchmark.md.
 """
 
 from __future__ import annotations
@@ -55,38 +59,48 @@ def resolve_env_id(env_id: str) -> str:
     raise CkilError(f"unknown environment {env_id!r}; known: {', '.join(ENV_IDS)}")
 
 
-def _start_shift(env: Any) -> Any:
-    """Wrap LunarLander so that every reset moves the lander to the top-left (module doc)."""
+def _start_shift(env: Any, x: float) -> Any:
+    """Wrap LunarLander so that every reset moves the lander to world x = ``x`` (module doc)."""
     import gymnasium as gym
+    from gymnasium.envs.box2d.lunar_lander import SCALE, VIEWPORT_W
+
+    half_w = VIEWPORT_W / SCALE / 2
 
     class StartShift(gym.Wrapper):  # type: ignore[type-arg]
         def reset(self, **kwargs: Any) -> Any:
             obs, info = self.env.reset(**kwargs)
             u: Any = self.env.unwrapped
-            dx = START_SHIFT_X - u.lander.position[0]
+            dx = x - u.lander.position[0]
             for body in [u.lander, *u.legs]:
-                x, y = body.position
-                body.position = (x + dx, y)
-            obs, _, _, _, info2 = self.env.step(0)
-            info.update(info2)
+                bx, by = body.position
+                body.position = (bx + dx, by)
+            obs = np.array(obs, copy=True)
+            obs[0] = (u.lander.position[0] - half_w) / half_w
             return obs, info
 
     return StartShift(env)
 
 
-def make_env(env_id: str, variant: str = "normal", **kwargs: Any) -> Any:
-    """Create one Gymnasium environment, optionally in an evaluation variant."""
+def make_env(
+    env_id: str, variant: str = "normal", *, start_shift_x: float = START_SHIFT_X, **kwargs: Any
+) -> Any:
+    """Create one Gymnasium environment, optionally in an evaluation variant.
+
+    ``start_shift_x``: the lander's start x (world units, 0..20, helipad at 10) in the
+    ``start_shift`` variant."""
     import gymnasium as gym
 
     env_id = resolve_env_id(env_id)
     if variant not in VARIANTS:
         raise CkilError(f"unknown environment variant {variant!r}; known: {', '.join(VARIANTS)}")
+    if not 0.0 < start_shift_x < 20.0:
+        raise CkilError(f"start_shift_x must lie inside the viewport (0, 20), got {start_shift_x}")
     env = gym.make(env_id, **kwargs)
     if variant == "start_shift":
         if not env_id.startswith("LunarLander"):
             env.close()
             raise CkilError(f"variant 'start_shift' exists only for LunarLander, not {env_id}")
-        env = _start_shift(env)
+        env = _start_shift(env, start_shift_x)
     return env
 
 
