@@ -39,8 +39,8 @@ VARIANTS: dict[str, tuple[str, str | None, dict[str, Any]]] = {
     # Today's default: the scale of the rule's h1 chosen on held-out demonstration episodes.
     "ckil_default": ("ckil", None, {}),
     # Fixed scales: the rule's h1 unscaled, and the earlier default 0.1 (chosen on returns).
-    "ckil_scale1": ("ckil", None, {"scale_rule": "fixed", "bandwidth_scale": 1.0}),
-    "ckil_scale01": ("ckil", None, {"scale_rule": "fixed", "bandwidth_scale": 0.1}),
+    "ckil_scale1": ("ckil", None, {"bandwidth_scale": 1.0}),
+    "ckil_scale01": ("ckil", None, {"bandwidth_scale": 0.1}),
 }
 ENVS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
 
@@ -120,7 +120,7 @@ def key(row: dict[str, Any]) -> tuple[Any, ...]:
 
 def load_rows(path: Path) -> list[dict[str, Any]]:
     """Rows of a results file. (Rows written while the default was the fixed scale 0.1, before
-    ``scale_rule`` existed, read as ``ckil_scale01``. Rows written before that default became
+    the selection rule existed, read as ``ckil_scale01``. Rows written before that default became
     0.1 were relabelled once by the configuration they ran: ``ckil_default`` at scale 1.0 is
     ``ckil_scale1``, the old ``ckil_cv_x0.1`` at scale 0.1 is today's ``ckil_default``; each
     row's ``config`` records what actually ran.)"""
@@ -131,8 +131,11 @@ def load_rows(path: Path) -> list[dict[str, Any]]:
                 row = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut by a kill; it is rerun
-            if row.get("variant") == "ckil_default" and "scale_rule" not in row.get("config", {}):
-                # Written while the default was the fixed scale 0.1 (before scale_rule).
+            if (
+                row.get("variant") == "ckil_default"
+                and row.get("config", {}).get("bandwidth_scale") == 0.1
+            ):
+                # Written while the default was the fixed scale 0.1.
                 row["variant"] = "ckil_scale01"
             rows.append(row)
     return rows

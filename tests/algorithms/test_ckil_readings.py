@@ -58,7 +58,7 @@ def test_presets_differ_only_in_the_reading():
     for cfg in (unnorm, sd):
         diff = {k for k in base.__dataclass_fields__ if getattr(base, k) != getattr(cfg, k)}
         assert diff <= {"normalize_kernels", "bandwidth_reading"}
-    assert base.scale_rule == "fixed" and base.bandwidth_scale == 1.0
+    assert base.bandwidth_scale == 1.0
 
 
 def test_literal_readings_on_cartpole_pi_star(cartpole):
@@ -135,7 +135,7 @@ def test_default_fit_uses_the_selected_scale(cartpole):
     sel = fit.log.info["scale_selection"]
     bw = fit.log.info["bandwidth"]
     assert bw["scale"] == sel["chosen"]
-    fixed = make_learner("ckil", steps=30, scale_rule="fixed", bandwidth_scale=sel["chosen"])
+    fixed = make_learner("ckil", steps=30, bandwidth_scale=sel["chosen"])
     assert fixed.fit(cartpole).log.info["bandwidth"]["h1"] == pytest.approx(bw["h1"])
 
 

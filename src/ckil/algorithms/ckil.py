@@ -53,17 +53,18 @@ Open choices of the paper (ckil-notes section 2), each a config option:
     "h the bandwidth". ``std`` squares Table 1's h1 and explicit h1/h2/h3 before the kernels;
     the default h3 rule h3 = h1^((m+1)/m) then holds in either reading. Rules of thumb and
     cross-validation compute variances themselves, so ``std`` is refused with them.
-``scale_rule`` / ``bandwidth_scale`` / ``scale_grid`` / ``validation_fraction``
-    the rule's h1 is multiplied by a scale. The rules pick the bandwidth that is best for
-    *estimating T-hat*, not for the policy learnt from the balance equation, so by default
-    (``scale_rule = "validation"``) the scale is chosen from the demonstrations alone:
+``bandwidth_scale`` / ``scale_grid`` / ``validation_fraction``
+    the rule's h1 is multiplied by ``bandwidth_scale``. The rules pick the bandwidth that is
+    best for *estimating T-hat*, not for the policy learnt from the balance equation, so by
+    default (``bandwidth_scale = 0``) the scale is chosen from the demonstrations alone:
     :func:`select_bandwidth_scale` holds out a ``validation_fraction`` of the demonstration
     episodes (with a single episode: its last ``validation_fraction`` of steps), fits CKIL
     with each scale of ``scale_grid`` on the rest, and keeps the scale whose policy has the
     lowest held-out Brier score on the expert's actions (ties go to the larger scale, i.e.
     the smoother estimate); CKIL is then refitted on all the data with it. No environment
-    and no return is used; the selection is deterministic given ``seed``. ``scale_rule =
-    "fixed"`` uses ``bandwidth_scale`` as given (the paper presets: 1.0).
+    and no return is used; the selection is deterministic given ``seed``. A positive
+    ``bandwidth_scale`` is used as given (the paper presets: 1.0; before this rule existed
+    the default was 0.1, chosen on evaluation returns).
 ``loss_weighting``
     ``sum`` (equation (6) literally: sums over j, i and the balance states), ``mean``
     (equation (8) with empirical probability measures mu and nu: the balance term averaged
@@ -131,23 +132,18 @@ class CKILConfig:
         "h is the variance (H = h I) or the standard deviation (H = h^2 I) of the kernels",
         choices=("variance", "std"),
     )
-    scale_rule: str = option(
-        "validation",
-        "multiplier on the rule's h1: chosen on held-out demonstration episodes, or fixed",
-        choices=("validation", "fixed"),
-    )
     bandwidth_scale: float = option(
-        1.0,
-        "scale_rule fixed: multiplier on the rule's h1 (not on an explicit h1)",
+        0.0,
+        "multiplier on the rule's h1 (not on an explicit h1); 0 = choose it on held-out "
+        "demonstration episodes",
         low=0,
-        low_open=True,
     )
     scale_grid: tuple[float, ...] = option(
-        (1.0, 0.3, 0.1, 0.03, 0.01), "scale_rule validation: the scales tried"
+        (1.0, 0.3, 0.1, 0.03, 0.01), "bandwidth_scale 0: the scales tried"
     )
     validation_fraction: float = option(
         0.2,
-        "scale_rule validation: fraction of the episodes (of one episode's steps) held out",
+        "bandwidth_scale 0: fraction of the episodes (of one episode's steps) held out",
         low=0,
         high=0.5,
         low_open=True,
@@ -222,7 +218,6 @@ PAPER_PRESET: dict[str, Any] = {
     "normalize_kernels": True,
     "bandwidth": "paper",
     "bandwidth_reading": "variance",
-    "scale_rule": "fixed",
     "bandwidth_scale": 1.0,
     "loss_weighting": "sum",
     "batch_size": 64,
@@ -396,7 +391,7 @@ class CKIL(Learner):
         log = TrainingLog()
         n_est = len(z) if c.mode == "exact" else min(c.batch_size, len(z))
         scale = c.bandwidth_scale
-        if c.scale_rule == "validation" and c.h1 is None:
+        if c.bandwidth_scale == 0 and c.h1 is None:
             scale, selection = select_bandwidth_scale(c, data)
             log.info["scale_selection"] = selection
         bw = self._bandwidths(z, n_est, scale)
@@ -518,7 +513,8 @@ def validation_split(
 def select_bandwidth_scale(config: CKILConfig, data: Transitions) -> tuple[float, dict[str, Any]]:
     """Choose the multiplier of the rule's h1 from the demonstrations alone.
 
-    Fits CKIL (``config`` with ``scale_rule = "fixed"``) for each scale of
+    Fits CKIL (``config`` with h1 fixed to the rule's h1 on the training part times the
+    scale) for each scale of
     ``config.scale_grid`` on the training part of :func:`validation_split` and scores each
     policy on the held-out transitions by the Brier score
     ``mean_s sum_a (pi(a | s) - 1[a = a_E(s)])^2`` (a proper scoring rule, bounded, and the
@@ -542,7 +538,7 @@ def select_bandwidth_scale(config: CKILConfig, data: Transitions) -> tuple[float
     onehot = np.eye(data.n_actions)[ys]
     briers, logliks = [], []
     # The rule's h1 (e.g. cross-validation of T-hat) for the training part, computed once.
-    base_learner = CKIL(dataclasses.replace(config, scale_rule="fixed", bandwidth_scale=1.0))
+    base_learner = CKIL(dataclasses.replace(config, bandwidth_scale=1.0))
     z_train = base_learner.standardized(q_train)[0]
     n_est = len(z_train) if config.mode == "exact" else min(config.batch_size, len(z_train))
     base = base_learner._bandwidths(z_train, n_est, 1.0)
@@ -550,7 +546,7 @@ def select_bandwidth_scale(config: CKILConfig, data: Transitions) -> tuple[float
     for scale in grid:
         sub = dataclasses.replace(
             config,
-            scale_rule="fixed",
+            bandwidth_scale=1.0,
             bandwidth_reading="variance",
             h1=base["h1"] * scale,
             h2=base["h2"],
