@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -217,19 +218,20 @@ def test_lock_is_released_when_the_sweep_fails(tmp_path):
 
 
 def test_two_concurrent_sweeps_never_duplicate_runs(bench_env):
-    """Two `ckil bench` processes on one results file: one runs, the other refuses with one
-    line naming the holder's PID; every run is in the file exactly once."""
+    """Two `ckil bench` processes on one results file: while the first runs, the second
+    refuses with one line naming the holder's PID and runs nothing; every row in the file
+    comes from the first; the first's death releases the lock."""
     env = {
         **os.environ,
         "PYTHONPATH": f"{SRC}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
         "OMP_NUM_THREADS": "1",
     }
     results = bench_env / "r.jsonl"
-    # The resume test's sweep, with runs long enough (2000 updates each) that the first
-    # sweep is still running when the second one starts.
+    # The resume test's sweep with long runs, so that the first sweep is surely still running
+    # (and holding the lock) when the second one starts; it is killed afterwards.
     cfg = bench_env / "long.toml"
-    cfg.write_text((HERE / "resume.toml").read_text().replace("steps = 300", "steps = 2000"))
-    assert "steps = 2000" in cfg.read_text()
+    cfg.write_text((HERE / "resume.toml").read_text().replace("steps = 300", "steps = 200000"))
+    assert "steps = 200000" in cfg.read_text()
     cmd = [
         sys.executable,
         "-m",
@@ -241,23 +243,27 @@ def test_two_concurrent_sweeps_never_duplicate_runs(bench_env):
         str(results),
         "--no-progress",
     ]
-    first = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    first = subprocess.Popen(
+        cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+    )
     try:
         deadline = time.time() + 120
-        while not (results.exists() and (bench_env / "r.jsonl.lock.pid").exists()):
+        while not (bench_env / "r.jsonl.lock.pid").exists():
             assert first.poll() is None, first.stderr.read() if first.stderr else ""
             assert time.time() < deadline
             time.sleep(0.05)
         second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-        running = first.poll() is None
-        assert first.wait(timeout=600) == 0
+        assert first.poll() is None, "the first sweep ended early; the test proves nothing"
     finally:
         if first.poll() is None:
-            first.kill()
+            os.killpg(first.pid, signal.SIGKILL)
+        first.wait(timeout=60)
         if first.stderr:
             first.stderr.close()
-    assert running, "the first sweep ended before the second started; the test proves nothing"
     assert second.returncode == 2, second.stdout + second.stderr
     assert second.stderr.count("\n") == 1 and f"in use by PID {first.pid}" in second.stderr
-    ids = [r["run_id"] for r in read_rows(results) if r["type"] == "run"]
-    assert len(ids) == 4 and len(set(ids)) == 4
+    rows = read_rows(results)
+    assert all(r.get("pid", first.pid) == first.pid for r in rows if r["type"] == "run")
+    ids = [r["run_id"] for r in rows if r["type"] == "run"]
+    assert len(ids) == len(set(ids))
+    ResultsStore(results).open().close()  # the killed holder's lock is gone
