@@ -96,3 +96,34 @@ def test_subsampling_errors(toy_dataset):
         to_transitions(toy_dataset, stride=3, offset="random")
     with pytest.raises(DataError, match="kept no transitions"):
         to_transitions(toy_dataset, stride=10, offset=6)
+
+
+def test_select_masks_every_field_and_keeps_the_metadata(toy_dataset):
+    from dataclasses import fields
+
+    tr = to_transitions(toy_dataset)
+    assert tr.env_id is None and to_transitions(toy_dataset).n_actions == 3
+    named = to_transitions(
+        type(toy_dataset)(toy_dataset.episodes, 3, env_id="CartPole-v1", metadata={})
+    )
+    assert named.env_id == "CartPole-v1"
+    for mask in (np.arange(len(tr)) % 3 == 1, np.array([0, 2, 5])):
+        sub = named.select(mask)
+        for f in fields(named):
+            v = getattr(named, f.name)
+            if isinstance(v, np.ndarray):
+                np.testing.assert_array_equal(getattr(sub, f.name), v[mask], err_msg=f.name)
+        assert (sub.n_actions, sub.env_id) == (3, "CartPole-v1")
+
+
+def test_subsample_is_to_transitions_with_the_same_arguments(toy_dataset):
+
+    a = subsample(toy_dataset, 2, offset="random", seed=7)
+    b = to_transitions(toy_dataset, stride=2, offset="random", seed=7)
+    for x, y in ((a.timestep, b.timestep), (a.episode, b.episode)):
+        np.testing.assert_array_equal(x, y)
+    c = subsample(toy_dataset, 2, offset=1)
+    np.testing.assert_array_equal(c.timestep, to_transitions(toy_dataset, 2, offset=1).timestep)
+    assert not np.array_equal(c.timestep, subsample(toy_dataset, 2).timestep)
+    with pytest.raises(DataError, match="offset='random' needs a seed"):
+        subsample(toy_dataset, 2, offset="random")

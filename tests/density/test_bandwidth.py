@@ -154,3 +154,76 @@ def test_cv_needs_ten_tuples():
     s, a, s2, a2 = _clusters(9, 0.3, 0)
     with pytest.raises(ConfigError, match="at least 10 tuples, got 9"):
         select_bandwidth_cv(s, a, s2, a2, n_actions=1)
+
+
+def test_messages_name_the_choices():
+    with pytest.raises(ConfigError) as err:
+        paper_h1("MountainCar-v0", 3)
+    assert str(err.value) == (
+        "bandwidth 'paper' is defined only for Acrobot-v1, CartPole-v1, LunarLander-v3 (data "
+        "from 'MountainCar-v0'); choose another bandwidth rule or set h1"
+    )
+
+
+def test_cv_documented_defaults_and_determinism():
+    import inspect
+
+    p = inspect.signature(select_bandwidth_cv).parameters
+    assert (p["holdout"].default, p["max_test"].default, p["max_train"].default) == (
+        0.2,
+        2000,
+        5000,
+    )
+    assert p["seed"].default == 0 and p["action_kernel"].default == "indicator"
+    s, a, s2, a2 = _clusters(300, 0.3, 0)
+    h0, d0 = select_bandwidth_cv(s, a, s2, a2, n_actions=1)
+    h1, d1 = select_bandwidth_cv(s, a, s2, a2, n_actions=1, seed=0)
+    assert h0 == h1 and d0 == d1  # the default seed is 0, and the split is reproducible
+    _, d2 = select_bandwidth_cv(s, a, s2, a2, n_actions=1, seed=1)
+    assert d2["mean_loglik"] != d0["mean_loglik"]  # another seed, another split
+
+
+def test_cv_smallest_sizes():
+    s, a, s2, a2 = _clusters(10, 0.3, 0)
+    _, d = select_bandwidth_cv(s, a, s2, a2, n_actions=1, holdout=0.1)
+    assert (d["n_test"], d["n_train"]) == (2, 8)  # at least two held out
+
+
+def test_cv_without_constants_shifts_each_score_by_the_dropped_log_constant():
+    """normalize=False drops K3's (2 pi h)^(-m/2) (K2's cancels in W), so each held-out mean
+    log T-hat rises by exactly m/2 log(2 pi h) at that grid point h."""
+    s, a, s2, a2 = _clusters(200, 0.3, 0)
+    s, s2 = np.hstack([s, s]), np.hstack([s2, s2 + 0.1])  # m = 2
+    _, with_c = select_bandwidth_cv(s, a, s2, a2, n_actions=1)
+    _, without = select_bandwidth_cv(s, a, s2, a2, n_actions=1, normalize=False)
+    want = np.array(with_c["mean_loglik"]) + np.log(2 * np.pi * np.array(with_c["grid"]))
+    np.testing.assert_allclose(without["mean_loglik"], want, rtol=1e-9)
+
+
+def test_cv_with_smooth_action_kernels_scores_every_held_out_tuple():
+    """Only the indicator kernel makes T-hat undefined for an action absent from training;
+    with Aitchison-Aitken every held-out tuple is scored, and the kernel and the number of
+    actions it spreads over change the scores."""
+    n = 200
+    s, a, s2, a2 = _clusters(n, 0.3, 0)
+    a = a.copy()
+    a[0] = 1
+    scores = {}
+    for seed in range(6):
+        _, ind = select_bandwidth_cv(s, a, s2, a2, n_actions=2, seed=seed)
+        _, aa = select_bandwidth_cv(
+            s, a, s2, a2, n_actions=2, seed=seed, action_kernel="aitchison_aitken"
+        )
+        assert aa["n_test"] == round(0.2 * n) and all(math.isfinite(v) for v in aa["mean_loglik"])
+        scores[seed] = (ind, aa)
+    assert any(i["n_test"] < a_["n_test"] for i, a_ in scores.values())
+    # Actions at random, s' shifted by the action: the action factor's weights matter.
+    a = np.random.default_rng(1).integers(2, size=n)
+    s2 = s2 + 0.3 * a[:, None]
+    _, aa2 = select_bandwidth_cv(s, a, s2, a2, n_actions=2, action_kernel="aitchison_aitken")
+    _, aa3 = select_bandwidth_cv(s, a, s2, a2, n_actions=3, action_kernel="aitchison_aitken")
+    assert aa2["mean_loglik"] != aa3["mean_loglik"]  # lambda / (c - 1) depends on c
+    _, g = select_bandwidth_cv(s, a, s2, a2, n_actions=2, action_kernel="gaussian")
+    assert g["mean_loglik"] != aa2["mean_loglik"] and all(
+        math.isfinite(v) for v in g["mean_loglik"]
+    )

@@ -77,7 +77,10 @@ def test_refusals():
     for h in (0, -1.0, float("nan"), float("inf"), "1"):
         with pytest.raises(ConfigError, match="bandwidth must be a positive number"):
             ProductKernel(h, 2)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="action kernel must be one of"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^action kernel must be one of gaussian, indicator, aitchison_aitken, got 'uniform'$",
+    ):
         ProductKernel(1.0, 2, action="uniform")
     for lam in (0.0, 1.0, 1.5):
         with pytest.raises(ConfigError, match="lambda must be in"):
