@@ -359,7 +359,7 @@ def _with_final_states_moved(data: Dataset, terminated: bool, moved: bool) -> Da
     return Dataset(tuple(eps), data.n_actions, env_id=data.env_id)
 
 
-@pytest.mark.parametrize("name", ALGOS)
+@pytest.mark.parametrize("name", [a for a in ALGOS if a not in GRID_FROM_ALL_STATES])
 def test_the_state_after_a_terminal_step_is_never_used(name, tiny, probe):
     kw = small_overrides(name, **TERMINAL_OVERRIDES.get(name, {}))
 
@@ -367,8 +367,6 @@ def test_the_state_after_a_terminal_step_is_never_used(name, tiny, probe):
         data = _with_final_states_moved(tiny, terminated, moved)
         return make_learner(name, **kw).fit(data).policy.action_probabilities(probe)
 
-    if name in GRID_FROM_ALL_STATES:
-        pytest.skip("the data grid's bounding box includes the final states (see above)")
     np.testing.assert_array_equal(probs(True, True), probs(True, False))
     if name in BOOTSTRAPS:  # the control: the same move after a time-limit end does matter
         assert not np.array_equal(probs(False, True), probs(False, False))
