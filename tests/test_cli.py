@@ -271,7 +271,7 @@ def test_data_not_matching_the_environment(capsys, tmp_path):
 
 def test_policy_not_matching_the_environment(capsys, policy_file):
     line = run_error(capsys, "evaluate", "--policy", str(policy_file), "--env", "lunarlander")
-    assert "takes 4-dimensional observations but lunarlander has 8" in line
+    assert "has 2 actions but environment LunarLander-v3 has 4" in line
     line = run_error(
         capsys,
         "evaluate",

@@ -92,7 +92,7 @@ def test_rollout_errors():
     pol = RandomPolicy(3)
     with pytest.raises(CkilError, match="n_episodes must be >= 1"):
         evaluate(pol, "Acrobot-v1", 0)
-    with pytest.raises(CkilError, match="policy has 3 actions but CartPole-v1 has 2"):
+    with pytest.raises(CkilError, match="policy has 3 actions but environment CartPole-v1 has 2"):
         evaluate(pol, "CartPole-v1", 1)
     with pytest.raises(CkilError, match="n_envs must be >= 1, got 0"):
         evaluate(pol, "Acrobot-v1", 2, n_envs=0)

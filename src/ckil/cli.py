@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from ckil.console import configure_logging, emit, text_table
 from ckil.errors import CkilError, ConfigError
 from ckil.fileio import atomic_write_text, check_output, json_default
 
@@ -41,13 +42,6 @@ class _Parser(argparse.ArgumentParser):
         raise CkilError(f"{self.prog}: {message}")
 
 
-def _emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
-    if getattr(args, "json", False):
-        print(json.dumps(payload, default=json_default))
-    else:
-        print(text)
-
-
 def _count(low: int) -> Callable[[str], int]:
     """argparse type: an integer >= ``low`` (seeds >= 0, workers and episodes >= 1)."""
 
@@ -66,14 +60,6 @@ def _count(low: int) -> Callable[[str], int]:
 
 _SEED = _count(0)
 _POSITIVE = _count(1)
-
-
-def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
-    cells = [list(map(str, header))] + [[str(c) for c in r] for r in rows]
-    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in cells]
-    lines.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------- algorithm options
@@ -172,7 +158,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         f"from expert {args.expert}; return {s.get('mean_return', float('nan')):.1f} ± "
         f"{s.get('std_return', float('nan')):.1f}, mean length {s['mean_length']:.1f}"
     )
-    _emit(args, {"path": str(path), **s}, text)
+    emit(args, {"path": str(path), **s}, text)
     return 0
 
 
@@ -197,7 +183,8 @@ def _check_dataset_env(ds: Any) -> None:
 
     Training itself needs no environment; a dataset from an unregistered environment (or with
     no ``env_id``) is trained on without this check."""
-    from ckil.envs import make_env, resolve_env_id
+    from ckil.envs import check_compatible, resolve_env_id
+    from ckil.errors import DataError
 
     if not ds.env_id:
         return
@@ -205,11 +192,7 @@ def _check_dataset_env(ds: Any) -> None:
         env_id = resolve_env_id(ds.env_id)
     except CkilError:
         return
-    env = make_env(env_id)
-    try:
-        ds.check_env(env)
-    finally:
-        env.close()
+    check_compatible(ds, env_id, what="dataset", error=DataError)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -240,7 +223,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     last = result.log.last()
     terms = ", ".join(f"{k}={v:.4g}" for k, v in last.items() if k != "step")
     text = f"trained {learner.name} on {ds.n_steps} steps in {result.wall_time_s:.1f}s -> {path}\nfinal log: {terms}"
-    _emit(
+    emit(
         args,
         {
             "path": str(path),
@@ -285,25 +268,11 @@ def _load_policy_arg(args: argparse.Namespace) -> tuple[Any, str]:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from ckil.envs import make_env
+    from ckil.envs import check_compatible
     from ckil.evaluation import evaluate
 
     policy, label = _load_policy_arg(args)
-    env = make_env(args.env)
-    try:
-        obs_dim = getattr(policy, "obs_dim", None)
-        import numpy as np
-
-        d = int(np.prod(env.observation_space.shape))
-        n = int(getattr(env.action_space, "n", -1))
-        if obs_dim is not None and obs_dim != d:
-            raise CkilError(
-                f"{label} takes {obs_dim}-dimensional observations but {args.env} has {d}"
-            )
-        if policy.n_actions != n:
-            raise CkilError(f"{label} has {policy.n_actions} actions but {args.env} has {n}")
-    finally:
-        env.close()
+    check_compatible(policy, args.env, what=label)
     r = evaluate(
         policy,
         args.env,
@@ -319,7 +288,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         f"{label} on {r.env_id} ({r.variant}): mean return {r.mean:.2f} ± {r.std:.2f} "
         f"over {r.n_episodes} episodes (seeds {r.seed}..{r.seed + r.n_episodes - 1})"
     )
-    _emit(args, r.to_dict(), text)
+    emit(args, r.to_dict(), text)
     return 0
 
 
@@ -338,7 +307,7 @@ def cmd_info(args: argparse.Namespace) -> int:
             f"ckil {ckil.__version__}\nalgorithms: {', '.join(payload['algorithms'])}\n"
             f"environments: {', '.join(ENV_IDS)}"
         )
-        _emit(args, payload, text)
+        emit(args, payload, text)
         return 0
     path = Path(args.file)
     if not path.exists():
@@ -347,12 +316,12 @@ def cmd_info(args: argparse.Namespace) -> int:
         from ckil.data import load_dataset
 
         s = load_dataset(path).summary()
-        _emit(args, s, "\n".join(f"{k}: {v}" for k, v in s.items()))
+        emit(args, s, "\n".join(f"{k}: {v}" for k, v in s.items()))
     else:
         from ckil.policies import read_policy_header
 
         h = read_policy_header(path)
-        _emit(args, h, json.dumps(h, indent=2))
+        emit(args, h, json.dumps(h, indent=2))
     return 0
 
 
@@ -369,11 +338,11 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
     )
     rows = [(r["name"], f"{r['mean']:.1f}", f"{r['std']:.1f}") for r in res["rows"]]
     text = (
-        _table(rows, ["policy", "mean return", "std"])
+        text_table(rows, ["policy", "mean return", "std"])
         + f"\n\n{args.algo} trained on {args.episodes} CartPole-v1 episodes in {res['train_s']:.1f}s; "
         f"evaluated on {args.eval_episodes} episodes.\nplot: {res['plot']}\npolicy: {res['policy']}"
     )
-    _emit(args, res, text)
+    emit(args, res, text)
     return 0
 
 
@@ -528,6 +497,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         args = build_parser(argv).parse_args(argv)
+        configure_logging(quiet=bool(getattr(args, "json", False)))
         return int(args.func(args))
     except (CkilError, FileNotFoundError, json.JSONDecodeError) as err:
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__

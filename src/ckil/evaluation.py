@@ -24,8 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from ckil.envs.compat import check_compatible
 from ckil.envs.registry import make_env, resolve_env_id
 from ckil.errors import CkilError
+from ckil.policies import Policy
 
 __all__ = [
     "KL_FLOOR",
@@ -73,7 +75,7 @@ class EvalResult:
 
 
 def _choose(
-    policy: Any,
+    policy: Policy,
     obs: np.ndarray,
     slots: np.ndarray,
     rngs: list[np.random.Generator | None],
@@ -102,7 +104,7 @@ def _choose(
 
 def rollout(
     env_id: str,
-    policy: Any,
+    policy: Policy,
     n_episodes: int,
     seed: int = 0,
     *,
@@ -144,7 +146,6 @@ def rollout(
             progress=progress,
             desc=desc,
         )
-    import gymnasium as gym
 
     from ckil.progress import progress_bar
 
@@ -158,13 +159,8 @@ def rollout(
     k = min(int(n_envs), n_episodes)
     envs = [make_env(env_id, variant)]
     try:
-        act_space = envs[0].action_space
-        if not isinstance(act_space, gym.spaces.Discrete):
-            raise CkilError(f"{env_id} has a non-discrete action space")
-        n_actions = int(act_space.n)
-        pol_n = getattr(policy, "n_actions", n_actions)
-        if int(pol_n) != n_actions:
-            raise CkilError(f"policy has {pol_n} actions but {env_id} has {n_actions}")
+        check_compatible(policy, envs[0])
+        n_actions = int(envs[0].action_space.n)
         envs += [make_env(env_id, variant) for _ in range(k - 1)]
         need_rng = (not deterministic) or epsilon > 0
         returns = np.zeros(n_episodes)
@@ -258,7 +254,7 @@ def _rollout_worker(
 
 def _rollout_parallel(
     env_id: str,
-    policy: Any,
+    policy: Policy,
     n_episodes: int,
     seed: int,
     n_workers: int,
@@ -293,7 +289,7 @@ def _rollout_parallel(
 
 
 def evaluate(
-    policy: Any,
+    policy: Policy,
     env_id: str,
     n_episodes: int = 300,
     seed: int = 10_000,
@@ -327,7 +323,7 @@ def evaluate(
 
 
 def evaluate_sequential(
-    policy: Any, env_id: str, n_episodes: int, seed: int = 10_000, variant: str = "normal"
+    policy: Policy, env_id: str, n_episodes: int, seed: int = 10_000, variant: str = "normal"
 ) -> EvalResult:
     """One episode at a time, one policy call per step: the slow reference path.
 
@@ -371,7 +367,9 @@ def random_return(
 KL_FLOOR = 1e-3
 
 
-def empirical_kl(expert: Any, policy: Any, states: np.ndarray, floor: float = KL_FLOOR) -> float:
+def empirical_kl(
+    expert: Policy, policy: Policy, states: np.ndarray, floor: float = KL_FLOOR
+) -> float:
     """Mean over ``states`` of KL(expert(. | s) || policy(. | s)), in nats: the one KL of ckil.
 
     The paper's Appendix C metric. ``states`` should be states the expert visits that the

@@ -63,8 +63,10 @@ __all__ = [
     "EpsilonPerturbed",
     "MLPPolicy",
     "Policy",
+    "PolicyBase",
     "RandomPolicy",
     "TabularPolicy",
+    "as_batch",
     "load_policy",
 ]
 
@@ -82,7 +84,8 @@ class Policy(Protocol):
     def action_probabilities(self, obs: np.ndarray) -> np.ndarray: ...
 
 
-def _batch(obs: np.ndarray, obs_dim: int | None = None) -> tuple[np.ndarray, bool]:
+def as_batch(obs: np.ndarray, obs_dim: int | None = None) -> tuple[np.ndarray, bool]:
+    """``obs`` as a float64 ``(n, obs_dim)`` batch, and whether it was one observation."""
     x = np.asarray(obs, dtype=np.float64)
     single = x.ndim == 1
     if single:
@@ -101,8 +104,9 @@ def sample_actions(probs: np.ndarray, rng: np.random.Generator | None) -> np.nda
     return np.minimum((u > cdf).sum(axis=1), probs.shape[1] - 1).astype(np.int64)
 
 
-class _PolicyBase:
-    """Shared ``predict`` built on ``action_probabilities`` / ``scores``."""
+class PolicyBase:
+    """Base of the concrete policies: a shared ``predict`` built on
+    ``action_probabilities`` / ``scores``."""
 
     n_actions: int
     obs_dim: int | None = None
@@ -117,7 +121,7 @@ class _PolicyBase:
     def predict(
         self, obs: np.ndarray, deterministic: bool = True, rng: np.random.Generator | None = None
     ) -> np.ndarray:
-        x, single = _batch(obs, self.obs_dim)
+        x, single = as_batch(obs, self.obs_dim)
         if deterministic:
             a = np.argmax(self.scores(x), axis=1).astype(np.int64)
         else:
@@ -125,7 +129,7 @@ class _PolicyBase:
         return a[:1].reshape(()) if single else a
 
 
-class RandomPolicy(_PolicyBase):
+class RandomPolicy(PolicyBase):
     """Uniformly random actions (the paper's random reference level)."""
 
     def __init__(self, n_actions: int, seed: int | None = None) -> None:
@@ -133,25 +137,25 @@ class RandomPolicy(_PolicyBase):
         self._rng = np.random.default_rng(seed)
 
     def action_probabilities(self, obs: np.ndarray) -> np.ndarray:
-        x, _ = _batch(obs)
+        x, _ = as_batch(obs)
         return np.full((x.shape[0], self.n_actions), 1.0 / self.n_actions)
 
     def predict(
         self, obs: np.ndarray, deterministic: bool = True, rng: np.random.Generator | None = None
     ) -> np.ndarray:
         # A random policy is random even when asked for its "deterministic" action.
-        x, single = _batch(obs)
+        x, single = as_batch(obs)
         a = np.asarray((rng or self._rng).integers(self.n_actions, size=x.shape[0]), dtype=np.int64)
         return a[:1].reshape(()) if single else a
 
 
-class EpsilonPerturbed(_PolicyBase):
+class EpsilonPerturbed(PolicyBase):
     """``policy`` whose action is replaced by a uniformly random one with probability ``epsilon``:
     probabilities ``(1 - epsilon) p + epsilon / n_actions``. (Rollouts apply the same
     perturbation through their ``epsilon`` argument; this class exposes its probabilities,
     e.g. for the KL metric against an epsilon-perturbed expert.)"""
 
-    def __init__(self, policy: Any, epsilon: float) -> None:
+    def __init__(self, policy: Policy, epsilon: float) -> None:
         if not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
         self.policy = policy
@@ -170,7 +174,7 @@ class EpsilonPerturbed(_PolicyBase):
 _ACTIVATIONS = ("relu", "elu", "tanh")
 
 
-class MLPPolicy(_PolicyBase):
+class MLPPolicy(PolicyBase):
     """A categorical policy from an MLP over (optionally standardised) observations.
 
     ``logits = net((obs - obs_mean) / obs_std) / temperature``; with ``obs_clip = c`` the
@@ -235,7 +239,7 @@ class MLPPolicy(_PolicyBase):
     def _forward(self, obs: np.ndarray) -> np.ndarray:
         import torch
 
-        x, _ = _batch(obs, self.obs_dim)
+        x, _ = as_batch(obs, self.obs_dim)
         with torch.no_grad():
             return (
                 self.net(self.normalize(torch.from_numpy(x.astype(np.float32))))
@@ -308,7 +312,7 @@ def build_mlp(in_dim: int, out_dim: int, hidden: Sequence[int], activation: str 
     return nn.Sequential(*layers)
 
 
-class TabularPolicy(_PolicyBase):
+class TabularPolicy(PolicyBase):
     """A table of action probabilities per discrete state, behind a grid discretiser."""
 
     kind = "tabular"
@@ -329,7 +333,7 @@ class TabularPolicy(_PolicyBase):
         self.config = dict(config or {})
 
     def action_probabilities(self, obs: np.ndarray) -> np.ndarray:
-        x, _ = _batch(obs, self.obs_dim)
+        x, _ = as_batch(obs, self.obs_dim)
         return self.table[self.discretizer.index(x)]
 
     def save(self, path: str | os.PathLike[str]) -> Path:

@@ -51,15 +51,22 @@ def test_quick_profile_then_report(bench_env, capsys):
     assert "0 runs done (0 failed), 4 already finished" in capsys.readouterr().out
     assert len(_runs("q.jsonl")) == 4
     assert main(["report", "q.jsonl", "--out", "rep"]) == 0
-    md = Path("rep/report.md").read_text()
-    assert "## Headline" in md and "| CartPole-v1 | figure1 | bc | 1 |" in md
+    md = Path("rep/report.md").read_text()  # the generic report: one section per experiment
+    assert "## Experiments" in md and "### figure1: CartPole-v1 (normal)" in md
+    assert "| bc | 1 |" in md and "## Headline" not in md
     assert Path("rep/figure1_cartpole.png").stat().st_size > 10_000
+    # The paper's layout is a template any results file can be reported in.
+    assert main(["report", "q.jsonl", "--out", "rep2", "--template", "paper"]) == 0
+    md = Path("rep2/report.md").read_text()
+    assert "## Headline" in md and "| CartPole-v1 | figure1 | bc | 1 |" in md
+    assert main(["report", "q.jsonl", "--out", "rep3", "--sections", "experiments,nope"]) == 2
+    assert "unknown report section 'nope'" in capsys.readouterr().err
 
 
 def test_tiny_sweep_covers_every_report_section(bench_env, capsys):
     cfg_path = HERE / "tiny.toml"
     assert main(["bench", "--config", str(cfg_path), "--results", "t.jsonl", "--no-progress"]) == 0
-    assert "not_yet_registered" in capsys.readouterr().out  # the skipped optional entry
+    assert "not_yet_registered" in capsys.readouterr().err  # the logged skip notice
     runs = _runs("t.jsonl")
     expected = {s.run_id for s in expand_runs(load_config(cfg_path))}
     assert {r["run_id"] for r in runs} == expected and len(runs) == len(expected)

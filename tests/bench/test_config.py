@@ -136,7 +136,7 @@ def test_shipped_profiles_load_and_expand():
     notices: list[str] = []
     runs = expand_runs(paper, notices)
     assert any(r.label == "bc" and r.experiment == "figure1" for r in runs)
-    with pytest.raises(ConfigError, match="unknown profile 'nope'; known: paper, quick"):
+    with pytest.raises(ConfigError, match=r"unknown profile 'nope'; known: .*paper, quick"):
         load_profile("nope")
 
 

@@ -35,10 +35,10 @@ def _runs(path):
 @pytest.mark.ray
 def test_ray_rows_equal_process_pool_rows(bench_env):
     cfg = parse_config(SWEEP)
-    local = run_sweep(cfg, "p.jsonl", workers=2, progress=False, log=lambda m: None)
+    local = run_sweep(cfg, "p.jsonl", workers=2, progress=False)
     assert local["runner"] == "processes" and local["runs_done"] == 4
     assert not ray.is_initialized()
-    res = run_sweep(cfg, "r.jsonl", workers=2, ray=True, progress=False, log=lambda m: None)
+    res = run_sweep(cfg, "r.jsonl", workers=2, ray=True, progress=False)
     assert not ray.is_initialized()  # the local instance it started is shut down again
     assert res["runner"] == "ray" and res["runs_done"] == 4 and res["runs_failed"] == 0
     rows = [r for r in read_rows("r.jsonl") if r["type"] == "run"]

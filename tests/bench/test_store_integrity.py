@@ -213,7 +213,7 @@ def test_lock_is_released_when_the_sweep_fails(tmp_path):
     p = tmp_path / "r.jsonl"
     for _ in range(2):  # the second call would hit our own lock if the first leaked it
         with pytest.raises(CkilError) as info:
-            run_sweep(cfg, p, progress=False, log=lambda m: None, cache=str(tmp_path / "c"))
+            run_sweep(cfg, p, progress=False, cache=str(tmp_path / "c"))
         assert not isinstance(info.value, LockError)
 
 

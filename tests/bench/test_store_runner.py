@@ -3,10 +3,24 @@
 import numpy as np
 import pytest
 
-from ckil.bench.runner import mountaincar_kl, worker_threads
+from ckil.bench.runner import worker_threads
 
 
-def test_mountaincar_kl_is_zero_for_the_expert_and_positive_otherwise():
+def _kl_ctx(policy, states, eps):
+    from types import SimpleNamespace
+
+    # The metric reads the held-out expert states; here they are given directly.
+    return SimpleNamespace(
+        env_id="MountainCar-v0",
+        policy=policy,
+        expert="heuristic",
+        epsilon=eps,
+        held_out_states=lambda: states,
+    )
+
+
+def test_registered_kl_metric_is_zero_for_the_expert_and_positive_otherwise():
+    from ckil.bench.metrics import METRICS
     from ckil.experts.heuristics import HeuristicExpert
     from ckil.policies import RandomPolicy
 
@@ -20,12 +34,25 @@ def test_mountaincar_kl_is_zero_for_the_expert_and_positive_otherwise():
         def action_probabilities(self, x):
             return (1 - eps) * HeuristicExpert("MountainCar-v0").action_probabilities(x) + eps / 3
 
-    assert mountaincar_kl(Mixed(), s, eps) == pytest.approx(0.0, abs=1e-12)
+    kl = METRICS["kl"]
+    assert kl(_kl_ctx(Mixed(), s, eps)) == pytest.approx(0.0, abs=1e-12)
     # Uniform learner: KL = sum p log(3 p) for p = (0.9667, 0.0167, 0.0167).
     p = np.array([1 - eps + eps / 3, eps / 3, eps / 3])
-    assert mountaincar_kl(RandomPolicy(3), s, eps) == pytest.approx(
-        float((p * np.log(3 * p)).sum())
-    )
+    assert kl(_kl_ctx(RandomPolicy(3), s, eps)) == pytest.approx(float((p * np.log(3 * p)).sum()))
+
+
+def test_unknown_metric_is_a_one_line_config_error():
+    from ckil.bench.config import parse_config
+    from ckil.errors import ConfigError
+
+    raw = {
+        "name": "x",
+        "metrics": ["kl", "nope"],
+        "algorithms": ["bc"],
+        "experiments": [{"name": "e", "envs": ["CartPole-v1"]}],
+    }
+    with pytest.raises(ConfigError, match="metrics unknown metric 'nope'; registered: kl, return"):
+        parse_config(raw, "x.toml")
 
 
 def test_worker_threads_split_the_cores(monkeypatch):

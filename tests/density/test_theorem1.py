@@ -3,7 +3,7 @@
 Synthetic MDP with closed-form densities: s ~ N(0, 1), pi(a=1 | s) = sigmoid(2 s),
 s' = 0.8 s + 0.3 (2a - 1) + 0.3 eps, a' ~ pi(. | s'). Bandwidths shrink as (A3) allows:
 h = 0.3 n^(-1/3) -> 0 and n^(-1/2) |H|^(-1/2) = n^(-1/2) h^(-1/2) -> 0.
-The same construction makes docs/theorem1.png (benchmarks/theorem1.py).
+The same construction makes docs/theorem1.png (tests/density/theorem1_figure.py).
 """
 
 import numpy as np

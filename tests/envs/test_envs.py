@@ -108,3 +108,28 @@ def test_grid_errors():
         GridDiscretizer((1.0,), (1.0,), (2,))
     with pytest.raises(DataError, match="expects 2-dimensional observations, got 3"):
         mountaincar_grid().index(np.zeros((1, 3)))
+
+
+def test_env_spec_resolves_once_and_is_accepted_where_ids_are():
+    from ckil.envs import EnvSpec, env_spec, make_env, resolve_env_id, space_info
+
+    spec = env_spec("cartpole")
+    assert spec == EnvSpec("CartPole-v1", 4, 2) and env_spec(spec) is spec
+    assert env_spec("CartPole-v1") is spec  # cached: no second environment is made
+    assert resolve_env_id(spec) == "CartPole-v1" and space_info(spec) == (4, 2)
+    env = make_env(spec)
+    try:
+        assert env.spec.id == "CartPole-v1"
+    finally:
+        env.close()
+
+
+def test_variant_registry_refuses_unknown_and_inapplicable_variants():
+    from ckil.envs import VARIANTS, EnvVariant, check_variant, register_variant
+
+    assert {"normal", "start_shift"} <= set(VARIANTS)
+    with pytest.raises(CkilError, match="unknown environment variant 'upside_down'"):
+        check_variant("upside_down", "CartPole-v1")
+    with pytest.raises(CkilError, match="already registered"):
+        register_variant(EnvVariant("normal", lambda env: env))
+    assert check_variant("start_shift", "LunarLander-v3").env_ids == ("LunarLander-v3",)

@@ -160,12 +160,11 @@ def test_conversion_reproduces_sb3_actions(algo):
         np.testing.assert_allclose(pol.action_probabilities(raw), probs, atol=1e-5)
 
 
-def test_train_resumes_from_checkpoint(tmp_path):
-
+def test_train_resumes_from_checkpoint(tmp_path, caplog):
     from ckil.experts.zoo_train import load_checkpoint, train_expert
 
-    logs: list[str] = []
-    kw = dict(checkpoint_every=512, progress=False, log=logs.append, eval_episodes=3)
+    caplog.set_level("INFO", logger="ckil.experts")
+    kw = dict(checkpoint_every=512, progress=False, eval_episodes=3)
     first = train_expert("CartPole-v1", tmp_path, total_steps=1024, **kw)
     assert first["training_steps"] == 1024
     assert [(g["from_step"], g["to_step"]) for g in first["training_segments"]] == [(0, 1024)]
@@ -175,7 +174,7 @@ def test_train_resumes_from_checkpoint(tmp_path):
     assert second["training_steps"] == 2048
     segs = [(g["from_step"], g["to_step"]) for g in second["training_segments"]]
     assert segs == [(0, 1024), (1024, 2048)]
-    assert any("resuming CartPole-v1" in m for m in logs)
+    assert any("resuming CartPole-v1" in m for m in caplog.messages)
     card = json.loads((tmp_path / "CartPole-v1" / "CartPole-v1.json").read_text())
     assert card["training_steps"] == 2048
     with pytest.raises(CkilError, match="other hyperparameters or seed"):

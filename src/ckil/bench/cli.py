@@ -20,11 +20,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
     cfg = load_config(args.config) if args.config else load_profile(args.profile or "quick")
     results = args.results or f"bench-{cfg.name}.jsonl"
     check_output(results, inputs=[args.config], what="results file")
-    quiet = bool(args.json)
-
-    def log(msg: str) -> None:
-        if not quiet:
-            print(msg, flush=True)
 
     try:
         res = run_sweep(
@@ -36,7 +31,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
             cache=args.cache_dir,
             retry_failed=args.retry_failed,
             progress=not args.no_progress,
-            log=log,
         )
     except KeyboardInterrupt:
         print(
@@ -61,9 +55,17 @@ def cmd_report(args: argparse.Namespace) -> int:
     from ckil.bench.report import write_report
 
     out = args.out or "bench-report"
+    spec: dict[str, Any] | None = None
+    if args.template and args.sections:
+        raise CkilError("give either --template or --sections, not both")
+    if args.template:
+        spec = {"template": args.template}
+    elif args.sections:
+        spec = {"sections": [x for x in args.sections.split(",") if x]}
     res = write_report(
         args.results,
         out,
+        spec,
         explain_with=tuple(args.explain_with or ()),
         bootstrap_seed=args.bootstrap_seed,
     )
@@ -77,13 +79,17 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
+    from ckil.bench.config import profile_names
+
     b = subparsers.add_parser(
         "bench",
         help="run a benchmark sweep (profile or TOML config), resumable",
         formatter_class=formatter,
     )
     b.add_argument(
-        "--profile", default=None, help="shipped profile: quick or paper (default quick)"
+        "--profile",
+        default=None,
+        help="shipped profile (default quick): " + ", ".join(profile_names()),
     )
     b.add_argument("--config", default=None, help="TOML sweep config (see docs/benchmark.md)")
     b.add_argument(
@@ -127,6 +133,14 @@ def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
         type=int,
         default=0,
         help="seed of the statistics section's bootstrap generator (default 0)",
+    )
+    r.add_argument(
+        "--template",
+        default=None,
+        help="report template (generic, paper); default: the one the sweep's config named",
+    )
+    r.add_argument(
+        "--sections", default=None, help="comma-separated report sections instead of a template"
     )
     common(r)
     r.set_defaults(func=cmd_report)

@@ -8,7 +8,7 @@ Format (``docs/benchmark.md`` has the full reference)::
     taus = [1, 3, 7, 10, 15]
     eval_episodes = 300
     eval_seed = 10000           # evaluation episode i resets with eval_seed + i
-    variant = "normal"          # or "start_shift" (LunarLander, Table 2)
+    variant = "normal"          # a registered environment variant (ckil.envs.VARIANTS)
     algorithms = ["bc", {algo = "ckil", preset = "paper", label = "ckil[paper]"}]
 
     [pool]                      # the expert pool each repeat draws its tau episodes from
@@ -32,8 +32,8 @@ per environment id and tau, e.g. the paper's bandwidth table) and ``optional`` (
 printed notice when the algorithm is not registered). An experiment may instead hold an
 ``ablation`` table (``algo``, ``preset``, ``param``, ``values``) that makes one entry per value.
 
-Seeds (choices where the issue is silent)
------------------------------------------
+Seeds (choices made here; the paper does not say)
+-------------------------------------------------
 * The data seed of a run is a stable hash of (base seed, pool spec, environment, tau,
   repeat) -- the data-relevant part of the config. It does not involve the algorithm, the
   experiment or the evaluation settings, so every algorithm of a repeat, and every experiment
@@ -57,7 +57,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from ckil.errors import ConfigError
+from ckil.envs import VARIANTS, check_variant, resolve_env_id
+from ckil.errors import CkilError, ConfigError
 
 __all__ = [
     "AlgoEntry",
@@ -82,6 +83,7 @@ _SHARED_KEYS = (
     "eval_seed",
     "eval_n_envs",
     "variant",
+    "metrics",
     "pool",
     "subsample",
     "algorithms",
@@ -92,12 +94,14 @@ _TOP_KEYS = (
     "seed",
     "save_policies",
     "override_tables",
+    "report",
     "experiments",
     *_SHARED_KEYS,
 )
 _EXP_KEYS = ("name", "envs", "exclude", "ablation", *_SHARED_KEYS)
 _POOL_KEYS = ("expert", "size", "seed", "epsilon")
 _SUB_KEYS = ("stride", "offset")
+_REPORT_KEYS = ("template", "sections")
 _ALGO_KEYS = ("algo", "preset", "label", "overrides", "env_tau_overrides", "optional")
 _ABL_KEYS = (
     "algo",
@@ -176,6 +180,7 @@ class Experiment:
     algorithms: tuple[Any, ...]  # raw entries; resolved against the registry by expand_runs
     exclude: tuple[str, ...] = ()
     ablation: dict[str, Any] | None = None
+    metrics: tuple[str, ...] = ()  # registered metrics (ckil.bench.metrics) each run records
 
 
 @dataclass(frozen=True)
@@ -185,6 +190,7 @@ class SweepConfig:
     experiments: tuple[Experiment, ...]
     description: str = ""
     save_policies: bool = True
+    report: dict[str, Any] = field(default_factory=dict)  # the [report] table
     raw: dict[str, Any] = field(default_factory=dict, compare=False)
     source: str = ""
 
@@ -219,6 +225,7 @@ class RunSpec:
     eval_seed: int
     eval_episodes: int
     eval_n_envs: int
+    metrics: tuple[str, ...] = ()  # not part of run_id: metrics do not change what is trained
 
     @property
     def key(self) -> tuple[Any, ...]:
@@ -338,10 +345,33 @@ def _algo_list(src: str, where: str, v: Any, tables: Mapping[str, Any]) -> tuple
     return tuple(out)
 
 
-def _resolve_env(src: str, where: str, v: Any) -> str:
-    from ckil.envs import resolve_env_id
-    from ckil.errors import CkilError
+def _metrics(src: str, where: str, v: Any) -> tuple[str, ...]:
+    from ckil.bench.metrics import check_metrics
 
+    if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        raise _err(src, where, f"must be a list of metric names, got {v!r}")
+    try:
+        check_metrics(tuple(v))
+    except CkilError as err:
+        raise _err(src, where, str(err)) from None
+    return tuple(v)
+
+
+def _report(src: str, v: Any) -> dict[str, Any]:
+    """The ``[report]`` table: a ``template`` name or a list of ``sections`` (the registered
+    report sections of :mod:`ckil.bench.report`)."""
+    from ckil.bench.report import check_report_spec
+
+    d = _table(src, "report", v)
+    _check_keys(src, "report", d, _REPORT_KEYS)
+    try:
+        check_report_spec(d)
+    except CkilError as err:
+        raise _err(src, "report", str(err)) from None
+    return dict(d)
+
+
+def _resolve_env(src: str, where: str, v: Any) -> str:
     try:
         return resolve_env_id(_str(src, where, v))
     except CkilError as err:
@@ -350,8 +380,6 @@ def _resolve_env(src: str, where: str, v: Any) -> str:
 
 def parse_config(raw: Mapping[str, Any], source: str = "config") -> SweepConfig:
     """Validate a parsed TOML document; every error is one line naming the key."""
-    from ckil.envs import VARIANTS
-
     src = source
     raw = dict(raw)
     _check_keys(src, "", raw, _TOP_KEYS)
@@ -391,6 +419,8 @@ def parse_config(raw: Mapping[str, Any], source: str = "config") -> SweepConfig:
             out["eval_seed"] = _int(src, p + "eval_seed", d["eval_seed"], 0)
         if "eval_n_envs" in d:
             out["eval_n_envs"] = _int(src, p + "eval_n_envs", d["eval_n_envs"], 1)
+        if "metrics" in d:
+            out["metrics"] = _metrics(src, p + "metrics", d["metrics"])
         if "variant" in d:
             v = _str(src, p + "variant", d["variant"])
             if v not in VARIANTS:
@@ -411,6 +441,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "config") -> SweepConfig:
         "eval_seed": 10_000,
         "eval_n_envs": 16,
         "variant": "normal",
+        "metrics": (),
         "pool": PoolSpec(),
         "subsample": (1, 0),
         "algorithms": None,
@@ -441,12 +472,11 @@ def parse_config(raw: Mapping[str, Any], source: str = "config") -> SweepConfig:
             )
         envs = tuple(_resolve_env(src, f"{w}.envs[{k}]", x) for k, x in enumerate(envs_raw))
         s = shared(e, w, top)
-        if s["variant"] == "start_shift":
-            bad = [x for x in envs if x != "LunarLander-v3"]
-            if bad:
-                raise _err(
-                    src, f"{w}.variant", f"'start_shift' exists only for LunarLander, not {bad[0]}"
-                )
+        for env_id in envs:
+            try:
+                check_variant(s["variant"], env_id)
+            except CkilError as err:
+                raise _err(src, f"{w}.variant", str(err)) from None
         exclude = e.get("exclude", [])
         if not isinstance(exclude, list) or not all(isinstance(x, str) for x in exclude):
             raise _err(src, f"{w}.exclude", f"must be a list of algorithm names, got {exclude!r}")
@@ -475,18 +505,11 @@ def parse_config(raw: Mapping[str, Any], source: str = "config") -> SweepConfig:
             Experiment(
                 name=ename,
                 envs=envs,
-                repeats=s["repeats"],
-                taus=s["taus"],
-                eval_episodes=s["eval_episodes"],
-                eval_seed=s["eval_seed"],
-                eval_n_envs=s["eval_n_envs"],
-                variant=s["variant"],
-                pool=s["pool"],
                 stride=s["subsample"][0],
                 offset=s["subsample"][1],
-                algorithms=s["algorithms"],
                 exclude=tuple(exclude),
                 ablation=ablation,
+                **{k: v for k, v in s.items() if k != "subsample"},
             )
         )
     return SweepConfig(
@@ -495,6 +518,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "config") -> SweepConfig:
         experiments=tuple(experiments),
         description=description,
         save_policies=save_policies,
+        report=_report(src, raw.get("report", {})),
         raw=raw,
         source=source,
     )
@@ -654,6 +678,7 @@ def expand_runs(cfg: SweepConfig, notices: list[str] | None = None) -> list[RunS
                                 config_name=cfg.name,
                                 ablation=e.ablation,
                                 eval_n_envs=exp.eval_n_envs,
+                                metrics=exp.metrics,
                                 **spec,  # type: ignore[arg-type]
                             )
                         )

@@ -1,4 +1,4 @@
-"""The CKIL paper's published numbers, transcribed from ``reference-results.md``.
+"""The CKIL paper's published numbers; docs/paper_numbers.md lists them with their provenance.
 
 Figure values were read off the published plots by eye: treat them as +-10 (CartPole,
 LunarLander) and +-5 (Acrobot). Table 2 is printed in the paper (mean +- std of return).
@@ -7,7 +7,15 @@ They are used only to print "paper" and "difference" columns beside our own resu
 
 from __future__ import annotations
 
-__all__ = ["FIGURE1", "LEVELS", "READ_OFF", "TABLE2", "paper_column"]
+__all__ = [
+    "FIGURE1",
+    "LEVELS",
+    "READ_OFF",
+    "TABLE2",
+    "TABLE2_ENV",
+    "TABLE2_VARIANT",
+    "paper_column",
+]
 
 _COLS = ("CKIL", "BC", "IQ-Learn", "EDM", "RCAL", "VDICE", "AVRIL", "DSFN")
 
@@ -57,6 +65,8 @@ LEVELS = {
 }
 
 # Table 2: LunarLander start shift, mean and std of return.
+TABLE2_ENV = "LunarLander-v3"
+TABLE2_VARIANT = "start_shift"
 TABLE2: dict[str, dict[int, tuple[float, float]]] = {
     "EDM": {
         1: (-406.37, 340.03),

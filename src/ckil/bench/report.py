@@ -1,6 +1,20 @@
 """``ckil report RESULTS --out DIR``: figures, tables and ``report.md`` from a results file.
 
-What is aggregated (choices where the spec is silent)
+Sections and templates
+----------------------
+A report is a list of registered sections (:func:`register_section`): functions that
+take a :class:`ReportContext` and return markdown lines, saving figures as they go. A
+sweep config's ``[report]`` table names a template (``template = "paper"``) or lists
+``sections``; the sweep records it in the results file, and ``ckil report`` uses it unless
+told otherwise (``--template``, ``--sections``). ``generic`` (the default) is the protocol,
+one plot and table per experiment (every recorded metric included), failed runs and
+versions; ``paper`` lays the same runs out as the paper's Figure 1, Figure 2, Table 2 and
+Appendix H with the paper's numbers beside ours (:mod:`ckil.bench.paper`) and the
+explain-the-paper table; both templates carry the statistics section
+(:mod:`ckil.bench.stats_report`: IQM, bootstrap intervals, paired differences). A new section
+(statistics, say) is one decorated function.
+
+What is aggregated (choices where the paper is silent)
 -----------------------------------------------------
 * A run's score is its mean return over its evaluation episodes. A curve point is the mean
   of those scores over the repeats; the band is +- one standard deviation over the repeats
@@ -10,9 +24,10 @@ What is aggregated (choices where the spec is silent)
   taken), and the std over repeats is given beside it.
 * When a run appears more than once (``--retry-failed``, or two sweeps writing one file) the
   last row wins; the report says how many rows that replaced.
-* Runs are grouped by (experiment, environment, variant). Groups on MountainCar-v0 give a
-  Figure 2 panel (KL and return), start-shift groups give Table 2, groups from an
-  ``ablation`` give ablation plots, all others give Figure 1 style plots. Every Figure 1
+* Runs are grouped by (experiment, environment, variant). In the ``paper`` template, groups
+  that recorded the ``kl`` metric give a Figure 2 panel (KL and return), groups evaluated in
+  an environment variant give Table 2, groups from an ``ablation`` give ablation plots, all
+  others give Figure 1 style plots. Every Figure 1
   style group on CartPole, Acrobot or LunarLander is compared with the paper's Figure 1,
   whatever its subsampling (the paper does not say which data its CKIL numbers used).
 * Expert level: mean return of the pool's episodes. Random level: a uniformly random policy
@@ -24,6 +39,8 @@ from __future__ import annotations
 import math
 import re
 from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +50,17 @@ from ckil.bench import paper
 from ckil.bench.store import read_rows
 from ckil.errors import CkilError
 from ckil.fileio import atomic_write_text, check_output, save_figure
+from ckil.registries import registrar
 
-__all__ = ["aggregate", "write_report"]
+__all__ = [
+    "SECTIONS",
+    "TEMPLATES",
+    "ReportContext",
+    "aggregate",
+    "check_report_spec",
+    "register_section",
+    "write_report",
+]
 
 _ENV_SHORT = {
     "CartPole-v1": "cartpole",
@@ -123,23 +149,10 @@ def _curve(
         n = min(pts[t]["n"] for t in x)
         ax.plot(x, m, marker="o", ms=4, color=c, label=f"{label} ({n} repeats)")
         ax.fill_between(x, m - s, m + s, color=c, alpha=0.18, linewidth=0)
-    if refs:
-        if refs.get("expert") is not None:
-            ax.axhline(
-                refs["expert"],
-                ls="--",
-                color="black",
-                lw=1.2,
-                label=f"expert ({refs['expert']:.0f})",
-            )
-        if refs.get("random") is not None:
-            ax.axhline(
-                refs["random"],
-                ls="--",
-                color="gray",
-                lw=1.2,
-                label=f"random ({refs['random']:.0f})",
-            )
+    for level, color in (("expert", "black"), ("random", "gray")):
+        v = (refs or {}).get(level)
+        if v is not None:
+            ax.axhline(v, ls="--", color=color, lw=1.2, label=f"{level} ({v:.0f})")
     ax.set_xticks(sorted(taus))
     ax.set_xlabel("expert trajectories in the training set (τ)")
     ax.set_ylabel(ylabel)
@@ -171,37 +184,64 @@ def _returns_plot(
     _save(fig, path)
 
 
-def _figure2_plot(
+_METRIC_LABELS = {"kl": "KL(expert ‖ learner), nats\n(mean over visited states)"}
+_METRIC_TITLES = {"kl": "empirical KL divergence (lower is better)"}
+
+
+def _metrics_plot(
     path: Path,
     title: str,
     agg_ret: dict[str, dict[int, dict[str, float]]],
-    agg_kl: dict[str, dict[int, dict[str, float]]],
+    metrics: dict[str, dict[str, dict[int, dict[str, float]]]],
     refs: dict[str, Any] | None,
     n_eval: int,
 ) -> None:
+    """Return against τ, and one more panel per recorded metric (the metric panels first)."""
     plt = _plt()
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.6))
-    if agg_kl:
-        _curve(
-            a1,
-            agg_kl,
-            sorted(agg_kl),
-            None,
-            "KL(expert ‖ learner), nats\n(mean over visited states)",
-        )
-        a1.set_title("(a) empirical KL divergence (lower is better)", fontsize=10)
-        a1.legend(fontsize=8)
+    panels = [m for m, a in metrics.items() if a]
+    if not panels:
+        _returns_plot(path, title, agg_ret, refs, n_eval)
+        return
+    fig, axes = plt.subplots(1, len(panels) + 1, figsize=(6 * (len(panels) + 1), 4.6))
+    for k, (ax, m) in enumerate(zip(axes, panels, strict=False)):
+        _curve(ax, metrics[m], sorted(metrics[m]), None, _METRIC_LABELS.get(m, m))
+        ax.set_title(f"({chr(97 + k)}) {_METRIC_TITLES.get(m, m)}", fontsize=10)
+        ax.legend(fontsize=8)
+    ax = axes[-1]
     _curve(
-        a2,
+        ax,
         agg_ret,
         sorted(agg_ret),
         refs,
         f"mean return per episode\n(over {n_eval} evaluation episodes)",
     )
-    a2.set_title("(b) return (higher is better)", fontsize=10)
-    a2.legend(fontsize=8)
-    fig.suptitle(title + " · band: ±1 std over repeats", fontsize=10)
+    ax.set_title(f"({chr(97 + len(panels))}) return (higher is better)", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.suptitle(title.replace("\n", " · ") + " · band: ±1 std over repeats", fontsize=10)
     _save(fig, path)
+
+
+def _metrics_table(
+    agg: dict[str, dict[int, dict[str, float]]],
+    metrics: dict[str, dict[str, dict[int, dict[str, float]]]],
+) -> list[str]:
+    names = sorted(m for m, a in metrics.items() if a)
+    head = "| algorithm | τ | mean return ± std over repeats | " + "".join(
+        f"{m} ± std over repeats | " for m in names
+    )
+    lines = [head + "repeats | train s/run |", "|---|---|---|" + "---|" * len(names) + "---|---|"]
+    for label in sorted(agg):
+        for tau, a in sorted(agg[label].items()):
+            cells = []
+            for m in names:
+                k = metrics[m].get(label, {}).get(tau)
+                cells.append(f"{k['mean']:.4g} ± {k['std']:.2g}" if k else "-")
+            lines.append(
+                f"| {label} | {tau} | {_fmt(a['mean'])} ± {_fmt(a['std'])} | "
+                + "".join(c + " | " for c in cells)
+                + f"{a['n']} | {_fmt(a['train_s'])} |"
+            )
+    return lines
 
 
 # ----------------------------------------------------------------------------- report
@@ -218,38 +258,37 @@ def _describe_group(rs: list[dict[str, Any]]) -> str:
     return f"{data}; pool: {pool['size']} episodes of expert `{pool['expert']}`{eps}; variant `{r['variant']}`"
 
 
-def write_report(
-    results: str | Path,
-    out: str | Path,
-    explain_with: tuple[str | Path, ...] = (),
-    bootstrap_seed: int = 0,
-    bootstrap_reps: int = 2000,
-) -> dict[str, Any]:
-    """Write figures and ``report.md`` into ``out``; return what was written.
+@dataclass
+class ReportContext:
+    """What every report section sees: the results file's rows, split and de-duplicated,
+    the output folder, the report options (the config's ``[report]`` table) and the figures
+    written so far (a section that saves a figure appends its file name)."""
 
-    ``explain_with``: more results files whose configurations the "explain the paper"
-    table searches as well; ``bootstrap_seed`` seeds the statistics section's generator."""
-    if bootstrap_seed < 0 or bootstrap_reps < 1:
-        raise CkilError(
-            f"bootstrap seed must be >= 0 and resamples >= 1, got {bootstrap_seed} and {bootstrap_reps}"
-        )
-    notices: list[str] = []  # e.g. a partial last line of a sweep still being written
-    rows = read_rows(results, notices)
-    all_runs = [r for r in rows if r["type"] == "run"]
-    if not all_runs:
-        raise CkilError(f"{results}: no finished runs to report")
-    latest, replaced = _latest(all_runs)
-    ok = [r for r in latest if r["status"] == "ok"]
-    failed = [r for r in latest if r["status"] != "ok"]
-    refs_rows = [r for r in rows if r["type"] == "reference"]
-    sweeps = [r for r in rows if r["type"] == "sweep"]
-    out = check_output(out, inputs=[results], what="report", directory=True)
-    for name in ("report.md",):
-        check_output(out / name, inputs=[results], what="report file")
-    out.mkdir(parents=True, exist_ok=True)
+    results: Path
+    out: Path
+    rows: list[dict[str, Any]]
+    latest: list[dict[str, Any]]
+    ok: list[dict[str, Any]]
+    failed: list[dict[str, Any]]
+    replaced: int
+    sweeps: list[dict[str, Any]]
+    references: list[dict[str, Any]]
+    options: dict[str, Any]
+    figures: list[str] = field(default_factory=list)
+    explain_with: tuple[str | Path, ...] = ()  # more results files for the explain table
+    bootstrap_seed: int = 0
+    bootstrap_reps: int = 2000
 
-    def refs_for(r: dict[str, Any]) -> dict[str, Any] | None:
-        for ref in reversed(refs_rows):
+    def groups(self) -> list[tuple[tuple[str, str, str], list[dict[str, Any]]]]:
+        """Finished runs grouped by (experiment, environment, variant), sorted."""
+        g: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
+        for r in self.ok:
+            g[(r["experiment"], r["env_id"], r["variant"])].append(r)
+        return sorted(g.items())
+
+    def refs_for(self, r: dict[str, Any]) -> dict[str, Any] | None:
+        """Expert and random levels for a run's environment, variant and pool."""
+        for ref in reversed(self.references):
             if (
                 ref["env_id"] == r["env_id"]
                 and ref["variant"] == r["variant"]
@@ -258,157 +297,399 @@ def write_report(
                 return {"expert": ref["expert"]["mean"], "random": ref["random"]["mean"]}
         return None
 
-    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
-    for r in ok:
-        groups[(r["experiment"], r["env_id"], r["variant"])].append(r)
 
-    figures: list[str] = []
-    md: list[str] = []
-    headline: list[str] = []
-    fig1: list[str] = []
-    fig2: list[str] = []
-    tab2: list[str] = []
-    abl: list[str] = []
-    for (exp, env, variant), rs in sorted(groups.items()):
-        n_eval = max(r["eval"]["n_episodes"] for r in rs)
-        refs = refs_for(rs[0])
-        agg = aggregate(rs)
-        algo_of = {r["label"]: r["algorithm"] for r in rs}
-        desc = _describe_group(rs)
-        name = f"{exp}_{_ENV_SHORT.get(env, _slug(env))}" + (
-            "" if variant == "normal" else f"_{variant}"
+Section = Callable[[ReportContext], list[str]]
+SECTIONS: dict[str, Section] = {}
+# Named section lists. A config's [report] table names one (``template = "paper"``) or lists
+# its own ``sections``; without either the report is ``generic``.
+TEMPLATES: dict[str, tuple[str, ...]] = {
+    "generic": (
+        "completeness",
+        "protocol",
+        "versions",
+        "statistics",
+        "explain",
+        "experiments",
+        "failed",
+    ),
+    "paper": (
+        "completeness",
+        "protocol",
+        "versions",
+        "headline",
+        "statistics",
+        "explain",
+        "figure1",
+        "figure2",
+        "table2",
+        "ablations",
+        "failed",
+    ),
+}
+
+
+register_section = registrar(SECTIONS, "report section")
+"""Decorator: ``@register_section("name")`` registers a report section, a function
+``(ReportContext) -> markdown lines`` that may also write figures into ``ctx.out``.
+Templates and ``[report] sections`` name sections by these names."""
+
+
+def resolve_sections(spec: dict[str, Any]) -> tuple[str, ...]:
+    """The section names a ``[report]`` table asks for (``template`` or ``sections``)."""
+    if "sections" in spec and "template" in spec:
+        raise CkilError("give either 'template' or 'sections', not both")
+    if "sections" in spec:
+        names = spec["sections"]
+        if not isinstance(names, list | tuple) or not all(isinstance(x, str) for x in names):
+            raise CkilError(f"sections must be a list of section names, got {names!r}")
+        names = tuple(names)
+    else:
+        t = spec.get("template", "generic")
+        if t not in TEMPLATES:
+            raise CkilError(f"unknown report template {t!r}; known: {', '.join(TEMPLATES)}")
+        names = TEMPLATES[t]
+    unknown = [n for n in names if n not in SECTIONS]
+    if unknown:
+        raise CkilError(
+            f"unknown report section {unknown[0]!r}; registered: {', '.join(sorted(SECTIONS))}"
         )
-        title = f"{env} ({variant}) · experiment {exp}\n{desc.split(';')[0]}"
-        if any(r.get("ablation") for r in rs):
-            path = out / _fig_name("ablation", name)
-            _returns_plot(path, title, agg, refs, n_eval)
-            figures.append(path.name)
-            abl += [f"### {env}: {exp}", "", desc, "", f"![{path.name}]({path.name})", ""]
-            abl += [*_plain_table(agg), ""]
-        elif env == "MountainCar-v0":
-            kl_runs = [r for r in rs if "kl" in r.get("metrics", {})]
-            agg_kl = aggregate(kl_runs, "kl") if kl_runs else {}
-            path = out / _fig_name("figure2", name)
-            _figure2_plot(path, title.replace("\n", " · "), agg, agg_kl, refs, n_eval)
-            figures.append(path.name)
-            fig2 += [f"### {env}: {exp}", "", desc, "", f"![{path.name}]({path.name})", ""]
-            fig2 += [*_figure2_table(agg, agg_kl), ""]
-        else:
-            path = out / _fig_name("figure1" if variant == "normal" else "table2", name)
-            _returns_plot(path, title, agg, refs, n_eval)
-            figures.append(path.name)
-            sect = fig1 if variant == "normal" else tab2
-            sect += [
-                f"### {env}: {exp} ({variant})",
-                "",
-                desc,
-                "",
-                f"![{path.name}]({path.name})",
-                "",
-            ]
-            if variant == "normal" and env in paper.FIGURE1:
-                sect += [*_figure1_table(env, agg, algo_of, refs), ""]
-                headline += _headline_rows(env, exp, agg, algo_of)
-            elif variant == "start_shift" and env == "LunarLander-v3":
-                sect += [*_table2(agg, algo_of), ""]
-            else:
-                sect += [*_plain_table(agg), ""]
+    return names
 
-    from ckil.bench.stats_report import completeness_note
 
-    md += ["# ckil benchmark report", "", completeness_note(latest, Path(results).stem), ""]
-    md += _protocol(rows, ok, latest, failed, replaced, sweeps, results)
-    if headline:
-        md += [
-            "## Headline: ours beside the paper at τ = 1 and 3",
-            "",
-            "Ours: mean over repeats of each run's mean evaluation return, ± std over repeats. "
-            "Paper: read off its Figure 1 by eye (±10 CartPole and LunarLander, ±5 Acrobot).",
-            "",
-            "| environment | experiment | algorithm | τ | ours | paper | ours − paper |",
-            "|---|---|---|---|---|---|---|",
-            *headline,
-            "",
-        ]
-    stats_md, stats_figs, explain_md = _statistics(
-        rows, latest, results, out, explain_with, bootstrap_seed, bootstrap_reps
+def check_report_spec(spec: dict[str, Any]) -> None:
+    """Raise a one-line :class:`CkilError` if ``spec`` names no valid template or sections."""
+    resolve_sections(spec)
+
+
+def write_report(
+    results: str | Path,
+    out: str | Path,
+    spec: dict[str, Any] | None = None,
+    *,
+    explain_with: tuple[str | Path, ...] = (),
+    bootstrap_seed: int = 0,
+    bootstrap_reps: int = 2000,
+) -> dict[str, Any]:
+    """Write figures and ``report.md`` into ``out``; return what was written.
+
+    ``spec`` is a ``[report]`` table (``{"template": "paper"}`` or ``{"sections": [...]}``);
+    by default the one the sweep recorded in the results file (its last ``sweep`` row), else
+    the ``generic`` template.
+    ``explain_with``: more results files whose configurations the "explain the paper"
+    table searches as well; ``bootstrap_seed`` seeds the statistics section's generator."""
+    if bootstrap_seed < 0 or bootstrap_reps < 1:
+        raise CkilError(
+            f"bootstrap seed must be >= 0 and resamples >= 1, got {bootstrap_seed} and {bootstrap_reps}"
+        )
+    results = Path(results)
+    notices: list[str] = []  # e.g. a partial last line of a sweep still being written
+    rows = read_rows(results, notices)
+    all_runs = [r for r in rows if r["type"] == "run"]
+    if not all_runs:
+        raise CkilError(f"{results}: no finished runs to report")
+    sweeps = [r for r in rows if r["type"] == "sweep"]
+    if spec is None:
+        recorded = [s["report"] for s in sweeps if s.get("report")]
+        spec = dict(recorded[-1]) if recorded else {}
+    names = resolve_sections(spec)
+    latest, replaced = _latest(all_runs)
+    out = check_output(out, inputs=[results], what="report", directory=True)
+    for name in ("report.md",):
+        check_output(out / name, inputs=[results], what="report file")
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = ReportContext(
+        results=results,
+        out=out,
+        rows=rows,
+        latest=latest,
+        ok=[r for r in latest if r["status"] == "ok"],
+        failed=[r for r in latest if r["status"] != "ok"],
+        replaced=replaced,
+        sweeps=sweeps,
+        references=[r for r in rows if r["type"] == "reference"],
+        options=spec,
+        explain_with=tuple(explain_with),
+        bootstrap_seed=bootstrap_seed,
+        bootstrap_reps=bootstrap_reps,
     )
-    md += [stats_md, "", explain_md, ""]
-    figures += stats_figs
-    if fig1:
-        md += ["## Figure 1 style: mean return against τ", "", *fig1]
-    if fig2:
-        md += [
-            "## Figure 2 style: tabular MountainCar",
-            "",
-            "The paper's Figure 2 gives no readable numbers (KL falls with τ; CKIL reaches expert "
-            "return at τ = 15 and stays above BC), so there is no paper column here.",
-            "",
-            *fig2,
-        ]
-    if tab2:
-        md += ["## Table 2: LunarLander with the start moved to the top-left corner", "", *tab2]
-    if abl:
-        md += [
-            "## Ablations (Appendix H)",
-            "",
-            "The paper's ablation figures give no readable numbers, so there is no paper column.",
-            "",
-            *abl,
-        ]
-    if failed:
-        md += [
-            "## Failed runs",
-            "",
-            "| experiment | environment | τ | algorithm | repeat | error |",
-            "|---|---|---|---|---|---|",
-        ]
-        for r in sorted(
-            failed, key=lambda r: (r["experiment"], r["env_id"], r["tau"], r["label"], r["repeat"])
-        ):
-            err = str(r.get("error", "")).replace("|", "\\|")
-            md.append(
-                f"| {r['experiment']} | {r['env_id']} | {r['tau']} | {r['label']} | {r['repeat']} | {err} |"
-            )
-        md.append("")
+    md = ["# ckil benchmark report", ""]
+    for name in names:
+        md += SECTIONS[name](ctx)
     report = out / "report.md"
     atomic_write_text(report, "\n".join(md))
     return {
         "report": str(report),
-        "figures": figures,
-        "n_runs": len(ok),
-        "n_failed": len(failed),
+        "sections": list(names),
+        "figures": ctx.figures,
+        "n_runs": len(ctx.ok),
+        "n_failed": len(ctx.failed),
         "replaced_rows": replaced,
         "notices": notices,
     }
 
 
-def _statistics(
-    rows: list[dict[str, Any]],
-    latest: list[dict[str, Any]],
-    results: str | Path,
-    out: Path,
-    explain_with: tuple[str | Path, ...],
-    seed: int,
-    reps: int,
-) -> tuple[str, list[str], str]:
-    """The statistics section and the explain-the-paper table (``ckil.bench.stats_report``)."""
-    from ckil.bench.stats_report import explain_section, load_result_rows, run_scores, stats_section
-
-    refs = [r for r in rows if r["type"] == "reference"]
-    source = Path(results).stem
-    md, figs = stats_section(
-        [*refs, *latest], out, np.random.default_rng(seed), reps=reps, source=source
+def _group_name(exp: str, env: str, variant: str) -> str:
+    return f"{exp}_{_ENV_SHORT.get(env, _slug(env))}" + (
+        "" if variant == "normal" else f"_{variant}"
     )
-    md += f"\n\nBootstrap generator: `numpy.random.default_rng({seed})`.\n"
-    runs = run_scores([*refs, *latest], source)
-    for extra in explain_with:
+
+
+def _group_title(exp: str, env: str, variant: str, desc: str) -> str:
+    return f"{env} ({variant}) · experiment {exp}\n{desc.split(';')[0]}"
+
+
+def _metric_names(rs: list[dict[str, Any]]) -> list[str]:
+    return sorted({k for r in rs for k, v in r.get("metrics", {}).items() if _is_number(v)})
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+# --------------------------------------------------------------------- generic sections
+@register_section("completeness")
+def _completeness_section(ctx: ReportContext) -> list[str]:
+    """A banner under the title: how complete the sweep is (``ckil.bench.stats_report``)."""
+    from ckil.bench.stats_report import completeness_note
+
+    return [completeness_note(ctx.latest, ctx.results.stem), ""]
+
+
+@register_section("statistics")
+def _statistics_section(ctx: ReportContext) -> list[str]:
+    """IQM and mean with stratified-bootstrap intervals, performance profiles, P(X > Y) and
+    paired differences (``ckil.bench.stats_report``)."""
+    from ckil.bench.stats_report import stats_section
+
+    rng = np.random.default_rng(ctx.bootstrap_seed)
+    md, figs = stats_section(
+        [*ctx.references, *ctx.latest],
+        ctx.out,
+        rng,
+        reps=ctx.bootstrap_reps,
+        source=ctx.results.stem,
+    )
+    ctx.figures.extend(figs)
+    return [md, "", f"Bootstrap generator: `numpy.random.default_rng({ctx.bootstrap_seed})`.", ""]
+
+
+@register_section("explain")
+def _explain_section(ctx: ReportContext) -> list[str]:
+    """The explain-the-paper table: which of our configurations come closest to each of the
+    paper's numbers, over this results file and ``explain_with``."""
+    from ckil.bench.stats_report import explain_section, load_result_rows, run_scores
+
+    runs = run_scores([*ctx.references, *ctx.latest], ctx.results.stem)
+    for extra in ctx.explain_with:
         other = load_result_rows(extra)
         other_latest, _ = _latest([r for r in other if r["type"] == "run"])
         runs += run_scores(
             [*(r for r in other if r["type"] == "reference"), *other_latest], Path(extra).stem
         )
-    return md, figs, explain_section(runs)
+    return [explain_section(runs), ""]
+
+
+@register_section("protocol")
+def _protocol_section(ctx: ReportContext) -> list[str]:
+    """What ran: configs, experiments, seeds, wall times."""
+    return _protocol(ctx.ok, ctx.latest, ctx.failed, ctx.replaced, ctx.sweeps, ctx.results)
+
+
+@register_section("experiments")
+def _experiments_section(ctx: ReportContext) -> list[str]:
+    """One subsection per (experiment, environment, variant): a plot of the return (and of
+    every recorded metric) against τ, and a table of every algorithm and τ."""
+    md = ["## Experiments", ""]
+    for (exp, env, variant), rs in ctx.groups():
+        n_eval = max(r["eval"]["n_episodes"] for r in rs)
+        desc = _describe_group(rs)
+        name = _group_name(exp, env, variant)
+        title = _group_title(exp, env, variant, desc)
+        agg = aggregate(rs)
+        metrics = {m: aggregate([r for r in rs if m in r["metrics"]], m) for m in _metric_names(rs)}
+        path = ctx.out / f"{name}.png"
+        _metrics_plot(path, title, agg, metrics, ctx.refs_for(rs[0]), n_eval)
+        ctx.figures.append(path.name)
+        md += [f"### {exp}: {env} ({variant})", "", desc, "", f"![{path.name}]({path.name})", ""]
+        md += [*_metrics_table(agg, metrics), ""]
+    return md
+
+
+@register_section("failed")
+def _failed_section(ctx: ReportContext) -> list[str]:
+    """Every failed run with its one-line reason."""
+    if not ctx.failed:
+        return []
+    md = [
+        "## Failed runs",
+        "",
+        "| experiment | environment | τ | algorithm | repeat | error |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in sorted(
+        ctx.failed,
+        key=lambda r: (r["experiment"], r["env_id"], r["tau"], r["label"], r["repeat"]),
+    ):
+        err = str(r.get("error", "")).replace("|", "\\|")
+        md.append(
+            f"| {r['experiment']} | {r['env_id']} | {r['tau']} | {r['label']} | {r['repeat']} | {err} |"
+        )
+    return [*md, ""]
+
+
+@register_section("versions")
+def _versions_section(ctx: ReportContext) -> list[str]:
+    """Every package version any row recorded."""
+    vers: dict[str, set[str]] = defaultdict(set)
+    for r in ctx.rows:
+        for k, v in (r.get("versions") or {}).items():
+            vers[k].add(v)
+    lines = ["## Versions", "", "| package | version(s) |", "|---|---|"]
+    lines += [f"| {k} | {', '.join(sorted(v))} |" for k, v in sorted(vers.items())]
+    return [*lines, ""]
+
+
+# ----------------------------------------------------------------- the paper's template
+@register_section("headline")
+def _headline_section(ctx: ReportContext) -> list[str]:
+    """Ours beside the paper's Figure 1 at τ = 1 and 3."""
+    headline: list[str] = []
+    for (exp, env, variant), rs in ctx.groups():
+        if _paper_kind(rs, env, variant) == "figure1" and env in paper.FIGURE1:
+            headline += _headline_rows(env, exp, aggregate(rs), _algo_of(rs))
+    if not headline:
+        return []
+    return [
+        "## Headline: ours beside the paper at τ = 1 and 3",
+        "",
+        "Ours: mean over repeats of each run's mean evaluation return, ± std over repeats. "
+        "Paper: read off its Figure 1 by eye (±10 CartPole and LunarLander, ±5 Acrobot).",
+        "",
+        "| environment | experiment | algorithm | τ | ours | paper | ours − paper |",
+        "|---|---|---|---|---|---|---|",
+        *headline,
+        "",
+    ]
+
+
+def _algo_of(rs: list[dict[str, Any]]) -> dict[str, str]:
+    return {r["label"]: r["algorithm"] for r in rs}
+
+
+def _paper_kind(rs: list[dict[str, Any]], env: str, variant: str) -> str:
+    """Which part of the paper a group is laid out like: an ablation, Figure 2 (groups that
+    recorded the KL metric), Table 2 (groups in an evaluation variant) or Figure 1."""
+    if any(r.get("ablation") for r in rs):
+        return "ablations"
+    if any("kl" in r.get("metrics", {}) for r in rs):
+        return "figure2"
+    return "figure1" if variant == "normal" else "table2"
+
+
+def _paper_groups(
+    ctx: ReportContext, kind: str
+) -> list[tuple[tuple[str, str, str], list[dict[str, Any]]]]:
+    return [(k, rs) for k, rs in ctx.groups() if _paper_kind(rs, k[1], k[2]) == kind]
+
+
+_Agg = dict[str, dict[int, dict[str, float]]]
+_Table = Callable[[str, str, list[dict[str, Any]], _Agg, dict[str, _Agg], Any], list[str]]
+
+
+def _paper_subsections(
+    ctx: ReportContext, kind: str, prefix: str, table: _Table, metric: str | None = None
+) -> list[str]:
+    """One figure and one table per group laid out like ``kind`` (``_paper_kind``)."""
+    sect: list[str] = []
+    for (exp, env, variant), rs in _paper_groups(ctx, kind):
+        agg, refs, desc = aggregate(rs), ctx.refs_for(rs[0]), _describe_group(rs)
+        metrics: dict[str, _Agg] = {}
+        if metric is not None:
+            m_runs = [r for r in rs if metric in r.get("metrics", {})]
+            metrics = {metric: aggregate(m_runs, metric)} if m_runs else {}
+        path = ctx.out / _fig_name(prefix, _group_name(exp, env, variant))
+        n_eval = max(r["eval"]["n_episodes"] for r in rs)
+        _metrics_plot(path, _group_title(exp, env, variant, desc), agg, metrics, refs, n_eval)
+        ctx.figures.append(path.name)
+        heading = f"### {env}: {exp}" + (f" ({variant})" if kind in ("figure1", "table2") else "")
+        sect += [heading, "", desc, "", f"![{path.name}]({path.name})", ""]
+        sect += [*table(env, variant, rs, agg, metrics, refs), ""]
+    return sect
+
+
+@register_section("figure1")
+def _figure1_section(ctx: ReportContext) -> list[str]:
+    """Figure 1 style: return against τ, with the paper's Figure 1 numbers beside ours."""
+
+    def table(
+        env: str, variant: str, rs: list[dict[str, Any]], agg: _Agg, m: Any, refs: Any
+    ) -> list[str]:
+        if env in paper.FIGURE1:
+            return _figure1_table(env, agg, _algo_of(rs), refs)
+        return _plain_table(agg)
+
+    sect = _paper_subsections(ctx, "figure1", "figure1", table)
+    return ["## Figure 1 style: mean return against τ", "", *sect] if sect else []
+
+
+@register_section("figure2")
+def _figure2_section(ctx: ReportContext) -> list[str]:
+    """Figure 2 style: KL and return against τ (groups that recorded the ``kl`` metric)."""
+
+    def table(
+        env: str, variant: str, rs: list[dict[str, Any]], agg: _Agg, m: Any, refs: Any
+    ) -> list[str]:
+        return _figure2_table(agg, m.get("kl", {}))
+
+    sect = _paper_subsections(ctx, "figure2", "figure2", table, metric="kl")
+    if not sect:
+        return []
+    return [
+        "## Figure 2 style: tabular MountainCar",
+        "",
+        "The paper's Figure 2 gives no readable numbers (KL falls with τ; CKIL reaches expert "
+        "return at τ = 15 and stays above BC), so there is no paper column here.",
+        "",
+        *sect,
+    ]
+
+
+@register_section("table2")
+def _table2_section(ctx: ReportContext) -> list[str]:
+    """Table 2: groups evaluated in a variant, beside the paper's Table 2 (start shift)."""
+
+    def table(
+        env: str, variant: str, rs: list[dict[str, Any]], agg: _Agg, m: Any, refs: Any
+    ) -> list[str]:
+        if variant == paper.TABLE2_VARIANT and env == paper.TABLE2_ENV:
+            return _table2(agg, _algo_of(rs))
+        return _plain_table(agg)
+
+    sect = _paper_subsections(ctx, "table2", "table2", table)
+    if not sect:
+        return []
+    return ["## Table 2: LunarLander with the start moved to the top-left corner", "", *sect]
+
+
+@register_section("ablations")
+def _ablations_section(ctx: ReportContext) -> list[str]:
+    """Appendix H style: one plot and table per ablation experiment."""
+
+    def table(
+        env: str, variant: str, rs: list[dict[str, Any]], agg: _Agg, m: Any, refs: Any
+    ) -> list[str]:
+        return _plain_table(agg)
+
+    sect = _paper_subsections(ctx, "ablations", "ablation", table)
+    if not sect:
+        return []
+    return [
+        "## Ablations (Appendix H)",
+        "",
+        "The paper's ablation figures give no readable numbers, so there is no paper column.",
+        "",
+        *sect,
+    ]
 
 
 def _fig_name(kind: str, name: str) -> str:
@@ -517,7 +798,6 @@ def _figure2_table(
 
 
 def _protocol(
-    rows: list[dict[str, Any]],
     ok: list[dict[str, Any]],
     latest: list[dict[str, Any]],
     failed: list[dict[str, Any]],
@@ -575,11 +855,5 @@ def _protocol(
         lines.append(
             f"- Training wall time: {sum(train):.1f} s in total, {np.mean(train):.2f} s per run on average"
         )
-    vers: dict[str, set[str]] = defaultdict(set)
-    for r in rows:
-        for k, v in (r.get("versions") or {}).items():
-            vers[k].add(v)
-    lines += ["", "## Versions", "", "| package | version(s) |", "|---|---|"]
-    lines += [f"| {k} | {', '.join(sorted(v))} |" for k, v in sorted(vers.items())]
     lines.append("")
     return lines

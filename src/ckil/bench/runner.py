@@ -17,20 +17,15 @@ then its row, fsynced, the moment the run comes back. A run that raises is recor
 ``failed`` row with the one-line reason (it does not stop the sweep); rerunning skips it
 unless ``retry_failed`` is set.
 
-MountainCar metric: for MountainCar-v0 every run also records ``metrics.kl``, the
-empirical KL divergence KL(expert || learner) of :func:`ckil.evaluation.empirical_kl` (the
-one KL of ckil, with its documented floor), averaged over the states of up to 100 pool
-episodes that the run did *not* train on (:func:`ckil.evaluation.held_out_states`, drawn
-with the run's data seed), so it is out of sample. The expert's action probabilities are
-the heuristic's one-hot choice mixed with the pool's epsilon
-(:class:`ckil.policies.EpsilonPerturbed`, exactly how the data were generated). It is
-computed for any policy (tabular or not), so BC's curve can sit beside CKIL's as in the
-paper's Figure 2.
+Metrics: besides the evaluation returns, each run records the registered metrics its
+experiment names (``metrics = ["kl"]`` in the config; :mod:`ckil.bench.metrics`) in the
+row's ``metrics`` table. The runner itself knows no environment.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import platform
 import socket
@@ -47,6 +42,8 @@ from ckil.bench.store import ResultsStore
 from ckil.errors import CkilError
 
 __all__ = ["execute_run", "run_sweep", "versions", "worker_threads"]
+
+logger = logging.getLogger("ckil.bench")
 
 
 # ------------------------------------------------------------------------- helpers
@@ -91,17 +88,6 @@ def _init_worker(threads: int) -> None:
     import torch
 
     torch.set_num_threads(threads)
-
-
-def mountaincar_kl(policy: Any, states: np.ndarray, epsilon: float) -> float:
-    """KL(expert || policy) over ``states`` against the epsilon-perturbed MountainCar
-    heuristic, through :func:`ckil.evaluation.empirical_kl`."""
-    from ckil.evaluation import empirical_kl
-    from ckil.experts.heuristics import HeuristicExpert
-    from ckil.policies import EpsilonPerturbed
-
-    expert = EpsilonPerturbed(HeuristicExpert("MountainCar-v0"), epsilon)
-    return empirical_kl(expert, policy, states)
 
 
 # ------------------------------------------------------------------------- one run
@@ -161,10 +147,10 @@ def _train_and_evaluate(
     spec: RunSpec, row: dict[str, Any], pool: Any, cache: str | None, save_policy: bool
 ) -> bytes | None:
     from ckil.algorithms.base import config_to_dict, get_learner_class, make_learner
+    from ckil.bench.metrics import RunContext, compute_metrics
     from ckil.bench.pools import draw_episodes, get_pool
     from ckil.data import to_transitions
     from ckil.evaluation import evaluate
-    from ckil.policies import TabularPolicy
 
     p = spec.pool
     if pool is None:
@@ -205,15 +191,20 @@ def _train_and_evaluate(
         "returns": [float(r) for r in res.returns],
         "lengths": [int(x) for x in res.lengths],
     }
-    metrics: dict[str, Any] = {}
-    if spec.env_id == "MountainCar-v0":
-        from ckil.evaluation import held_out_states
-
-        held = held_out_states(pool, idx, n_episodes=100, seed=spec.data_seed)
-        metrics["kl"] = mountaincar_kl(fit.policy, held, float(p["epsilon"]))
-        metrics["kl_states"] = {"held_out_episodes": min(100, len(pool.episodes) - len(idx))}
-        metrics["tabular"] = isinstance(fit.policy, TabularPolicy)
-    row["metrics"] = metrics
+    row["policy_class"] = type(fit.policy).__name__
+    ctx = RunContext(
+        env_id=spec.env_id,
+        variant=spec.variant,
+        policy=fit.policy,
+        train=trans,
+        pool=pool,
+        episodes=tuple(idx),
+        data_seed=spec.data_seed,
+        expert=p["expert"],
+        epsilon=float(p["epsilon"]),
+        evaluation=res,
+    )
+    row["metrics"] = compute_metrics(spec.metrics, ctx)
     if not save_policy:
         return None
     with tempfile.TemporaryDirectory(prefix="ckil-bench-") as d:
@@ -276,14 +267,16 @@ def run_sweep(
     cache: str | None = None,
     retry_failed: bool = False,
     progress: bool = True,
-    log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Run every unfinished run of ``cfg``, appending rows to ``results`` as they finish.
+
+    Notices, pool sources and failed runs are logged to ``logging.getLogger("ckil.bench")``;
+    progress is a progress bar (``progress=False`` hides it).
 
     The results file is locked for the whole sweep (:class:`~ckil.bench.store.ResultsStore`):
     a second sweep on the same file fails at once with one line naming this process."""
     store = ResultsStore(results)
-    store.open(log=log)
+    store.open(log=logger.warning)
     try:
         return _run_sweep(
             cfg,
@@ -294,7 +287,6 @@ def run_sweep(
             cache=cache,
             retry_failed=retry_failed,
             progress=progress,
-            log=log,
         )
     finally:
         store.close()
@@ -310,7 +302,6 @@ def _run_sweep(
     cache: str | None,
     retry_failed: bool,
     progress: bool,
-    log: Callable[[str], None],
 ) -> dict[str, Any]:
     from ckil.bench.pools import get_pool, pool_source
     from ckil.progress import progress_bar
@@ -323,7 +314,7 @@ def _run_sweep(
     notices: list[str] = []
     runs = expand_runs(cfg, notices)
     for n in notices:
-        log(f"notice: {n}")
+        logger.info(f"notice: {n}")
     if not runs:
         raise CkilError(f"sweep {cfg.name!r} has no runs (no registered algorithm matched)")
     failed_ids = {r["run_id"] for r in store.rows if r["type"] == "run" and r["status"] == "failed"}
@@ -333,7 +324,7 @@ def _run_sweep(
 
     todo = [r for r in runs if pending(r.run_id)]
     t_start = time.time()
-    log(
+    logger.info(
         f"sweep {cfg.name} ({cfg.config_hash}): {len(runs)} runs, {len(runs) - len(todo)} already "
         f"in {store.path}, {len(todo)} to do"
     )
@@ -344,7 +335,7 @@ def _run_sweep(
         if k not in pools:
             p = r.pool
             src = pool_source(r.env_id, p["expert"], p["size"], p["seed"], p["epsilon"], cache)
-            log(f"pool {r.env_id}: {p['size']} episodes of {p['expert']} (cache: {src})")
+            logger.info(f"pool {r.env_id}: {p['size']} episodes of {p['expert']} (cache: {src})")
             pools[k] = get_pool(
                 r.env_id,
                 p["expert"],
@@ -372,7 +363,7 @@ def _run_sweep(
         done_now += 1
         if row["status"] != "ok":
             n_failed += 1
-            log(
+            logger.warning(
                 f"run failed: {row['experiment']} {row['env_id']} tau={row['tau']} "
                 f"{row['label']} repeat {row['repeat']}: {row['error']}"
             )
@@ -409,6 +400,7 @@ def _run_sweep(
                 "type": "sweep",
                 "config_hash": cfg.config_hash,
                 "config_name": cfg.name,
+                "report": cfg.report,
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(t_start)),
                 "wall_s": wall,
                 "runner": runner,

@@ -9,8 +9,8 @@ every estimate and its 95% CI and of the paired differences against BC per cell.
 ``explain_section(rows)`` finds, for each method's curve in the paper's Figure 1, which of
 our configurations comes closest (max |difference| of mean return over the τ both have).
 
-Choices where the spec is silent
---------------------------------
+Choices made here (the paper does not say)
+------------------------------------------
 * A *group* is one (results file, experiment, variant, data) combination; its
   environments are the tasks. The paper's values are drawn only for normal-variant groups
   on the paper's Figure 1 environments.

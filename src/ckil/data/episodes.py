@@ -273,29 +273,11 @@ class Dataset:
 
     # ------------------------------------------------------------------ checks
     def check_env(self, env: Any) -> None:
-        """Raise :class:`DataError` unless ``env``'s spaces match this dataset's."""
-        import gymnasium as gym
+        """Raise :class:`DataError` unless ``env``'s spaces match this dataset's
+        (:func:`ckil.envs.check_compatible`)."""
+        from ckil.envs.compat import check_compatible
 
-        obs_space = (
-            env.single_observation_space
-            if hasattr(env, "single_observation_space")
-            else env.observation_space
-        )
-        act_space = (
-            env.single_action_space if hasattr(env, "single_action_space") else env.action_space
-        )
-        name = getattr(getattr(env, "spec", None), "id", None) or type(env).__name__
-        if not isinstance(act_space, gym.spaces.Discrete):
-            raise DataError(f"environment {name} has a non-discrete action space {act_space}")
-        if int(act_space.n) != self.n_actions:
-            raise DataError(
-                f"dataset has {self.n_actions} actions but environment {name} has {int(act_space.n)}"
-            )
-        d = int(np.prod(obs_space.shape)) if obs_space.shape else 1
-        if d != self.obs_dim:
-            raise DataError(
-                f"dataset observations have dimension {self.obs_dim} but environment {name} has {d}"
-            )
+        check_compatible(self, env, what="dataset", error=DataError)
 
 
 def _boundaries_from_flags(ends: np.ndarray) -> list[tuple[int, int]]:

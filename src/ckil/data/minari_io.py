@@ -164,18 +164,15 @@ def to_minari(
     env_arg: Any = None
     obs_space = act_space = None
     if dataset.env_id is not None:
-        from ckil.envs.registry import make_env, resolve_env_id
+        from ckil.envs.compat import check_compatible
+        from ckil.envs.registry import resolve_env_id
 
         try:
             env_id = resolve_env_id(dataset.env_id)
         except CkilError:
             env_id = None
         if env_id is not None:
-            env = make_env(env_id)
-            try:
-                dataset.check_env(env)
-            finally:
-                env.close()
+            check_compatible(dataset, env_id, what="dataset", error=DataError)
             env_arg = env_id
     if env_arg is None:
         obs_space = gym.spaces.Box(-np.inf, np.inf, (dataset.obs_dim,), np.float64)

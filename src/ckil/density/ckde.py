@@ -7,7 +7,7 @@ The estimators are the paper's equation (9). With data tuples ``l = 1..n`` of
     P-hat(s', a' | s_i, a_i) = sum_l K1((s', a'), (s'_l, a'_l)) W_il
     T-hat(s'     | s_i, a_i) = sum_l K3(s', s'_l) W_il
 
-Balance statistics (ckil-notes section 1). For balance points j = (s'_j, a'_j) and
+Balance statistics (docs/algebra.md, section 1). For balance points j = (s'_j, a'_j) and
 conditioning points i = (s_i, a_i), both taken from the data::
 
     P_ji = P-hat(s'_j, a'_j | s_i, a_i),   T_ji = T-hat(s'_j | s_i, a_i)
@@ -44,6 +44,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 
 from ckil.density.kernels import ProductKernel
 from ckil.errors import CkilError, ConfigError, DataError
@@ -104,7 +105,7 @@ class BalanceStatistics:
                 )
 
 
-def _sqdist_t(x: Any, y: Any) -> Any:
+def _sqdist_t(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Squared Euclidean distances between rows (torch), clamped at 0."""
     d = (x * x).sum(1)[:, None] + (y * y).sum(1)[None, :] - 2.0 * (x @ y.T)
     return d.clamp_min_(0.0)
@@ -301,9 +302,7 @@ class ConditionalKDE:
             return np.arange(n), self.next_actions_.copy()
         return np.repeat(np.arange(n), c), np.tile(np.arange(c), n)
 
-    def _torch_device(self) -> Any:
-        import torch
-
+    def _torch_device(self) -> torch.device:
         dev = self.device
         if dev == "auto":
             dev = "cuda" if torch.cuda.is_available() else "cpu"
@@ -323,8 +322,6 @@ class ConditionalKDE:
         h3 = h1 the state factors coincide and T = c3 sum_b Q_b is free; otherwise T = K3 W^T
         is a second product.
         """
-        import torch
-
         dev = self._torch_device()
         f64 = torch.float64
         n, c = self.n_, self.n_actions_
@@ -346,7 +343,7 @@ class ConditionalKDE:
         same_state_kernel = self.k1_.h == self.k3_.h
         step = max(1, self.max_block // max(n, 1))
 
-        def w_block(i0: int) -> Any:
+        def w_block(i0: int) -> torch.Tensor:
             lk = (
                 -0.5 * _sqdist_t(cond_S[i0 : i0 + step], S) / self.k2_.h
                 + la2[cond_a[i0 : i0 + step]][:, act]

@@ -16,7 +16,7 @@ Conventions (the paper's equation (4) with H = h I):
       ``1 - lam`` if ``a = a_l`` else ``lam / (c - 1)`` for ``c`` actions (Aitchison & Aitken
       1976, as in Li & Racine's mixed kernels); it sums to one over actions.
 
-* ``normalize=False`` drops the ``(2 pi h)^{-k/2}`` constants (the notes' option 4). The
+* ``normalize=False`` drops the ``(2 pi h)^{-k/2}`` constants (open choice 4 of docs/algebra.md). The
   indicator and Aitchison-Aitken factors carry no constant either way.
 """
 

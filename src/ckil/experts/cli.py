@@ -8,23 +8,15 @@ loads from the cache) the paper's pool of 1000 expert trajectories.
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import Any
+
+from ckil.console import emit, text_table
 
 __all__ = ["add_commands"]
 
 
-def _emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
-    from ckil.cli import _emit as emit
-
-    emit(args, payload, text)
-
-
 def cmd_experts_train(args: argparse.Namespace) -> int:
     from ckil.experts.zoo_train import train_expert
-
-    def log(msg: str) -> None:
-        print(msg, file=sys.stderr, flush=True)
 
     card = train_expert(
         args.env,
@@ -35,7 +27,6 @@ def cmd_experts_train(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         resume=not args.no_resume,
         progress=not args.no_progress,
-        log=log,
     )
     ev = card["evaluation"]
     text = (
@@ -43,12 +34,11 @@ def cmd_experts_train(args: argparse.Namespace) -> int:
         f"{card['seed']}): return {ev['mean_return']:.2f} ± {ev['std_return']:.2f} over "
         f"{ev['episodes']} episodes, mean length {ev['mean_length']:.1f}"
     )
-    _emit(args, card, text)
+    emit(args, card, text)
     return 0
 
 
 def cmd_experts_list(args: argparse.Namespace) -> int:
-    from ckil.cli import _table
     from ckil.experts.zoo import zoo_cards
 
     cards = zoo_cards()
@@ -65,8 +55,8 @@ def cmd_experts_list(args: argparse.Namespace) -> int:
                 f"{ev['mean_length']:.1f}",
             )
         )
-    text = _table(rows, ["environment", "expert", "steps", "mean return", "std", "mean length"])
-    _emit(args, {"experts": cards}, text)
+    text = text_table(rows, ["environment", "expert", "steps", "mean return", "std", "mean length"])
+    emit(args, {"experts": cards}, text)
     return 0
 
 
@@ -96,7 +86,7 @@ def cmd_experts_measure(args: argparse.Namespace) -> int:
             text += f"\ncard: {c['mean_return']:.2f} ± {c['std_return']:.2f}, length {c['mean_length']:.1f}"
         except Exception as err:
             text += f"\n(no card: {err})"
-    _emit(args, m, text)
+    emit(args, m, text)
     return 0
 
 
@@ -121,7 +111,7 @@ def cmd_pool(args: argparse.Namespace) -> int:
         f"{s['steps']} steps; return {s['mean_return']:.2f} ± {s['std_return']:.2f}, mean "
         f"length {s['mean_length']:.1f}; {how} -> {info['path']}"
     )
-    _emit(args, {**s, **info, "cached": cached}, text)
+    emit(args, {**s, **info, "cached": cached}, text)
     return 0
 
 

@@ -19,16 +19,15 @@ Expert names
 
 from __future__ import annotations
 
-from typing import Any
-
 from ckil.data.episodes import Dataset, Episode
 from ckil.envs.registry import resolve_env_id, space_info
 from ckil.errors import CkilError
+from ckil.policies import Policy
 
 __all__ = ["collect", "get_expert"]
 
 
-def get_expert(name: str, env_id: str) -> Any:
+def get_expert(name: str, env_id: str) -> Policy:
     """The expert ``name`` for ``env_id`` as a :class:`~ckil.policies.Policy`."""
     from ckil.experts.heuristics import HEURISTICS, HeuristicExpert
 
@@ -60,7 +59,7 @@ def get_expert(name: str, env_id: str) -> Any:
 
 def collect(
     env_id: str,
-    expert: str | Any = "heuristic",
+    expert: str | Policy = "heuristic",
     n_episodes: int = 10,
     seed: int = 0,
     *,

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ckil.policies import _batch, _PolicyBase
+from ckil.policies import PolicyBase, as_batch
 
 __all__ = ["HEURISTICS", "HeuristicExpert"]
 
@@ -66,7 +66,7 @@ HEURISTICS = {
 }
 
 
-class HeuristicExpert(_PolicyBase):
+class HeuristicExpert(PolicyBase):
     """A deterministic rule as a :class:`~ckil.policies.Policy` (one-hot probabilities)."""
 
     def __init__(self, env_id: str) -> None:
@@ -74,5 +74,5 @@ class HeuristicExpert(_PolicyBase):
         self.rule, self.n_actions, self.obs_dim = HEURISTICS[env_id]
 
     def action_probabilities(self, obs: np.ndarray) -> np.ndarray:
-        x, _ = _batch(obs, self.obs_dim)
+        x, _ = as_batch(obs, self.obs_dim)
         return np.eye(self.n_actions)[self.rule(x)]

@@ -80,9 +80,9 @@ def _expert_digest(expert: str, env_id: str) -> str:
 
     h = hashlib.sha256()
     if expert == "zoo":
-        from ckil.experts.zoo import _HEURISTIC, zoo_file
+        from ckil.experts.zoo import HEURISTIC_ZOO_ENVS, zoo_file
 
-        if env_id in _HEURISTIC:
+        if env_id in HEURISTIC_ZOO_ENVS:
             h.update(f"heuristic {__version__}".encode())
         else:
             f = zoo_file(env_id)

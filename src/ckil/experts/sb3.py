@@ -11,14 +11,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from ckil.errors import CkilError
-from ckil.policies import _batch, _PolicyBase
+from ckil.policies import PolicyBase, as_batch
 
 _ALGOS = ("dqn", "ppo", "a2c")
 
 
-class SB3Expert(_PolicyBase):
+class SB3Expert(PolicyBase):
     """Wrap an SB3 model: deterministic actions from ``model.predict``, probabilities from
     its action distribution (or one-hot argmax-Q for DQN)."""
 
@@ -31,7 +32,7 @@ class SB3Expert(_PolicyBase):
         self.obs_normalizer = obs_normalizer
 
     def _obs(self, obs: np.ndarray) -> np.ndarray:
-        x, _ = _batch(obs, self.obs_dim)
+        x, _ = as_batch(obs, self.obs_dim)
         if self.obs_normalizer is not None:
             x = self.obs_normalizer(x)
         return x.astype(np.float32)
@@ -41,8 +42,6 @@ class SB3Expert(_PolicyBase):
         return np.eye(self.n_actions)[np.asarray(a, np.int64).reshape(-1)]
 
     def action_probabilities(self, obs: np.ndarray) -> np.ndarray:
-        import torch
-
         x = self._obs(obs)
         pol = self.model.policy
         obs_t, _ = pol.obs_to_tensor(x)

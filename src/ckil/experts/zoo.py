@@ -32,6 +32,7 @@ from typing import Any
 
 from ckil.envs.registry import resolve_env_id
 from ckil.errors import CkilError
+from ckil.policies import Policy
 
 __all__ = [
     "ZOO_ENVS",
@@ -47,7 +48,7 @@ ZOO_ENVS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3", "MountainCar-v0")
 # Experts whose demonstrations are epsilon-perturbed by the collector (the paper's MountainCar).
 ZOO_EPSILON = {"MountainCar-v0": 0.05}
 # Environments whose zoo expert is a built-in heuristic rather than a shipped network.
-_HEURISTIC = ("MountainCar-v0",)
+HEURISTIC_ZOO_ENVS = ("MountainCar-v0",)
 
 
 def _check(env_id: str) -> str:
@@ -80,11 +81,11 @@ def zoo_cards() -> dict[str, dict[str, Any]]:
     return {e: zoo_card(e) for e in ZOO_ENVS if zoo_file(e, ".json").is_file()}
 
 
-def load_zoo_expert(env_id: str) -> Any:
+def load_zoo_expert(env_id: str) -> Policy:
     """The shipped expert of ``env_id`` as a :class:`~ckil.policies.Policy` (no network,
     no SB3, no pickle). MountainCar-v0 gives the heuristic; see :func:`zoo_epsilon`."""
     env_id = _check(env_id)
-    if env_id in _HEURISTIC:
+    if env_id in HEURISTIC_ZOO_ENVS:
         from ckil.experts.heuristics import HeuristicExpert
 
         return HeuristicExpert(env_id)
@@ -140,7 +141,7 @@ def heuristic_card(env_id: str, n_episodes: int = 300, progress: bool = False) -
     import ckil
 
     env_id = _check(env_id)
-    if env_id not in _HEURISTIC:
+    if env_id not in HEURISTIC_ZOO_ENVS:
         raise CkilError(f"the zoo expert of {env_id} is a trained network, not a heuristic")
     return {
         "env_id": env_id,

@@ -44,6 +44,7 @@ Conversion to :class:`~ckil.policies.MLPPolicy`
 from __future__ import annotations
 
 import json
+import logging
 import os
 import platform
 import time
@@ -53,9 +54,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from ckil.envs.registry import resolve_env_id
 from ckil.errors import CkilError
+
+logger = logging.getLogger("ckil.experts")
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -120,8 +124,6 @@ def _make_model(cfg: dict[str, Any], seed: int) -> tuple[Any, Any]:
 
 # ------------------------------------------------------------------ checkpoints
 def _t(a: Any) -> Any:
-    import torch
-
     return torch.as_tensor(np.asarray(a))
 
 
@@ -180,8 +182,6 @@ def save_checkpoint(
 ) -> None:
     """Write the checkpoint atomically. ``segments`` lists ``[start_step, end_step,
     wall_seconds]`` of every training call so far (the card reports them)."""
-    import torch
-
     from ckil.fileio import atomic_write
 
     with atomic_write(path, "wb") as f:
@@ -190,8 +190,6 @@ def save_checkpoint(
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint` (tensors and plain values only)."""
-    import torch
-
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises several error types for a bad file
@@ -235,7 +233,7 @@ def _restore(model: Any, state: dict[str, Any]) -> None:
         rb.pos, rb.full = int(r["pos"]), bool(r["full"])
 
 
-def _callback(total: int, every: int, save: Any, progress: bool, log: Any) -> Any:
+def _callback(total: int, every: int, save: Any, progress: bool) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
     from ckil.progress import progress_bar
@@ -260,7 +258,7 @@ def _callback(total: int, every: int, save: Any, progress: bool, log: Any) -> An
                     if ep
                     else ""
                 )
-                log(f"checkpoint at step {self.model.num_timesteps}/{total}; {msg}")
+                logger.info(f"checkpoint at step {self.model.num_timesteps}/{total}; {msg}")
 
         def _on_step(self) -> bool:
             self.bar.update(self.model.num_timesteps - self.bar.n)
@@ -296,7 +294,6 @@ def _linear_layers(seq: Any) -> tuple[list[Any], str | None]:
 def convert_sb3_policy(model: Any, env_id: str, config: dict[str, Any] | None = None) -> Any:
     """ckil's :class:`~ckil.policies.MLPPolicy` with the weights of an SB3 DQN/PPO/A2C model
     (and its VecNormalize statistics, if the model's env has them). See the module doc."""
-    import torch
     from stable_baselines3.common.torch_layers import FlattenExtractor
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -386,15 +383,12 @@ def train_expert(
     checkpoint_every: int | None = None,
     resume: bool = True,
     progress: bool = True,
-    log: Any = print,
     eval_episodes: int = EVAL_EPISODES,
 ) -> dict[str, Any]:
     """Train (or resume) the zoo expert of ``env_id``; write expert + card; return the card.
 
     ``eval_episodes`` (default 300, the card's standard) exists so that tests can keep the
     final evaluation short."""
-    import torch
-
     cfg = zoo_config(env_id)
     env_id = cfg["env_id"]
     seed = int(cfg["seed"] if seed is None else seed)
@@ -415,7 +409,7 @@ def train_expert(
                 f"{ckpt} was written with other hyperparameters or seed; "
                 "use another work folder or --no-resume"
             )
-        log(f"resuming {env_id} from {ckpt} at step {start}/{total}")
+        logger.info(f"resuming {env_id} from {ckpt} at step {start}/{total}")
     model, _ = _make_model(cfg, seed + start)
     if state is not None:
         _restore(model, state)
@@ -428,7 +422,7 @@ def train_expert(
         save_checkpoint(model, cfg_key, seed, ckpt, [*segments, seg])
 
     if model.num_timesteps < total:
-        cb = _callback(total, every, save, progress, log)
+        cb = _callback(total, every, save, progress)
         model.learn(
             total_timesteps=total - model.num_timesteps,
             callback=cb,
@@ -437,11 +431,11 @@ def train_expert(
         save()
         segments.append([float(start), float(model.num_timesteps), time.perf_counter() - t0])
     train_s = time.perf_counter() - t0
-    log(f"trained {env_id} to step {model.num_timesteps} in {train_s:.0f}s; converting")
+    logger.info(f"trained {env_id} to step {model.num_timesteps} in {train_s:.0f}s; converting")
 
     policy = convert_sb3_policy(model, env_id, {"source": "ckil experts train", **cfg_key})
     check = check_conversion(model, policy, env_id)
-    log(
+    logger.info(
         f"conversion check: {check['agreement']:.4%} of {check['states']} visited states and "
         f"{check['perturbed_agreement']:.4%} of {check['perturbed_states']} perturbed states agree"
     )
@@ -502,7 +496,7 @@ def train_expert(
     from ckil.fileio import atomic_write_text
 
     atomic_write_text(out / f"{env_id}.json", json.dumps(card, indent=2) + "\n")
-    log(
+    logger.info(
         f"{env_id}: {ev.mean:.2f} ± {ev.std:.2f} over {ev.n_episodes} episodes, mean length "
         f"{np.mean(ev.lengths):.1f} -> {out / (env_id + '.safetensors')}"
     )

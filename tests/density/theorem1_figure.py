@@ -1,6 +1,9 @@
 """Plot the error of P-hat and T-hat against n on the closed-form MDP of the Theorem 1 test.
 
-python benchmarks/theorem1.py      # writes docs/theorem1.png and prints the errors
+The figure of what ``test_theorem1.py`` checks (an accuracy measurement, not a speed one,
+so it lives beside its test rather than in ``benchmarks/``):
+
+    python tests/density/theorem1_figure.py      # writes docs/theorem1.png, prints the errors
 """
 
 import sys
@@ -8,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests" / "density"))
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from test_theorem1 import errors  # noqa: E402
 
