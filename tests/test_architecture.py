@@ -6,7 +6,7 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / "src" / "ckil"
 # The flow: a room may import the rooms before it in this list (and the side rooms).
 FLOW = ["data", "density", "algorithms", "evaluation", "experts", "bench", "quickstart", "cli"]
-SIDE = {"envs", "policies", "errors", "progress", "console", "registries", "__init__"}
+SIDE = {"envs", "policies", "errors", "progress", "console", "registries", "fileio", "workers", "__init__"}
 
 
 def _imports(path: Path) -> list[tuple[int, str, list[str]]]:
@@ -55,7 +55,7 @@ def test_side_rooms_import_no_flow_room_but_data():
     bad = []
     for f in sorted(SRC.rglob("*.py")):
         room = _room(f)
-        if room not in {"envs", "policies", "errors", "progress", "console", "registries"}:
+        if room not in SIDE - {"__init__"}:
             continue
         for line, module, _ in _imports(f):
             if module.startswith("ckil.") and module.split(".")[1] in set(FLOW) - {"data"}:
