@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ckil.console import configure_logging, emit, text_table
+from ckil.console import configure_logging, emit, subcommand, text_table
 from ckil.errors import CkilError, ConfigError
 from ckil.fileio import atomic_write_text, check_output, json_default
 
@@ -359,126 +359,139 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         sp.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
     fmt = _HelpFormatter
-    c = sub.add_parser(
-        "collect", help="record expert demonstrations to a .npz file", formatter_class=fmt
-    )
-    c.add_argument(
-        "--env",
-        required=True,
-        help="environment id or alias (cartpole, acrobot, lunarlander, mountaincar)",
-    )
-    c.add_argument(
-        "--expert",
-        default="heuristic",
-        help="zoo | heuristic | random | sb3:[algo:]PATH | policy:PATH",
-    )
-    c.add_argument("--episodes", type=_POSITIVE, default=10, help="number of episodes")
-    c.add_argument("--seed", type=_SEED, default=0, help="episode i resets with seed SEED+i")
-    c.add_argument(
-        "--epsilon",
-        type=float,
-        default=None,
-        help="probability of replacing an action by a random one (default: 0.05 for "
-        "--expert zoo on MountainCar-v0, the paper's perturbed heuristic; else 0)",
-    )
-    c.add_argument(
-        "--sample",
-        action="store_true",
-        help="sample the expert's actions instead of taking its argmax",
-    )
-    c.add_argument("--n-envs", type=_POSITIVE, default=16, help="parallel environments")
-    c.add_argument("--out", required=True, help="output .npz path")
-    common(c)
-    c.set_defaults(func=cmd_collect)
+    with subcommand(
+        sub, "collect", "record expert demonstrations to a .npz file", cmd_collect, fmt, common
+    ) as c:
+        c.add_argument(
+            "--env",
+            required=True,
+            help="environment id or alias (cartpole, acrobot, lunarlander, mountaincar)",
+        )
+        c.add_argument(
+            "--expert",
+            default="heuristic",
+            help="zoo | heuristic | random | sb3:[algo:]PATH | policy:PATH",
+        )
+        c.add_argument("--episodes", type=_POSITIVE, default=10, help="number of episodes")
+        c.add_argument("--seed", type=_SEED, default=0, help="episode i resets with seed SEED+i")
+        c.add_argument(
+            "--epsilon",
+            type=float,
+            default=None,
+            help="probability of replacing an action by a random one (default: 0.05 for "
+            "--expert zoo on MountainCar-v0, the paper's perturbed heuristic; else 0)",
+        )
+        c.add_argument(
+            "--sample",
+            action="store_true",
+            help="sample the expert's actions instead of taking its argmax",
+        )
+        c.add_argument("--n-envs", type=_POSITIVE, default=16, help="parallel environments")
+        c.add_argument("--out", required=True, help="output .npz path")
 
-    t = sub.add_parser(
+    with subcommand(
+        sub,
         "train",
-        help="train a policy on a .npz dataset (add --algo NAME --help for its options)",
-        formatter_class=fmt,
-    )
-    t.add_argument("--algo", required=True, help="algorithm name (ckil info lists them)")
-    t.add_argument("--data", required=True, help="dataset .npz written by ckil collect")
-    t.add_argument("--out", required=True, help="output policy file (.safetensors)")
-    t.add_argument("--preset", default=None, help="named preset of the algorithm, e.g. paper")
-    t.add_argument(
-        "--config", default=None, help="JSON file of algorithm options (flags override it)"
-    )
-    t.add_argument(
-        "--stride",
-        type=_POSITIVE,
-        default=1,
-        help="keep every STRIDE-th transition of each episode",
-    )
-    t.add_argument("--offset", default="0", help="subsampling offset: an integer or 'random'")
-    t.add_argument("--seed-offset", type=_SEED, default=0, help="seed for --offset random")
-    t.add_argument("--log", default=None, help="write the training log (JSON) here")
-    common(t)
-    algo = _scan_flag(argv, "--algo")
-    fields: list[str] = []
-    if algo:
-        try:
-            fields = _add_algo_options(t, algo)
-        except CkilError:
-            fields = []  # reported when the command runs
-    t.set_defaults(func=cmd_train, algo_fields=fields)
+        "train a policy on a .npz dataset (add --algo NAME --help for its options)",
+        cmd_train,
+        fmt,
+        common,
+    ) as t:
+        t.add_argument("--algo", required=True, help="algorithm name (ckil info lists them)")
+        t.add_argument("--data", required=True, help="dataset .npz written by ckil collect")
+        t.add_argument("--out", required=True, help="output policy file (.safetensors)")
+        t.add_argument("--preset", default=None, help="named preset of the algorithm, e.g. paper")
+        t.add_argument(
+            "--config", default=None, help="JSON file of algorithm options (flags override it)"
+        )
+        t.add_argument(
+            "--stride",
+            type=_POSITIVE,
+            default=1,
+            help="keep every STRIDE-th transition of each episode",
+        )
+        t.add_argument("--offset", default="0", help="subsampling offset: an integer or 'random'")
+        t.add_argument("--seed-offset", type=_SEED, default=0, help="seed for --offset random")
+        t.add_argument("--log", default=None, help="write the training log (JSON) here")
+        algo = _scan_flag(argv, "--algo")
+        fields: list[str] = []
+        if algo:
+            try:
+                fields = _add_algo_options(t, algo)
+            except CkilError:
+                fields = []  # reported when the command runs
+        t.set_defaults(algo_fields=fields)
 
-    e = sub.add_parser("evaluate", help="roll out a saved policy or an expert", formatter_class=fmt)
-    e.add_argument("--policy", default=None, help="policy file written by ckil train")
-    e.add_argument(
-        "--expert",
-        default=None,
-        help="evaluate an expert instead (zoo, heuristic, random, sb3:PATH)",
-    )
-    e.add_argument("--env", required=True, help="environment id or alias")
-    e.add_argument("--episodes", type=_POSITIVE, default=300, help="number of evaluation episodes")
-    e.add_argument("--seed", type=_SEED, default=10_000, help="episode i resets with seed SEED+i")
-    e.add_argument(
-        "--variant",
-        default="normal",
-        help="normal | start_shift (LunarLander, the paper's Table 2)",
-    )
-    e.add_argument(
-        "--sample", action="store_true", help="sample actions instead of taking the argmax"
-    )
-    e.add_argument(
-        "--n-envs", type=_POSITIVE, default=16, help="parallel environments per worker process"
-    )
-    e.add_argument(
-        "--workers",
-        type=_POSITIVE,
-        default=min(4, os.cpu_count() or 1),
-        help="worker processes (episodes split between them; numbers do not change)",
-    )
-    common(e)
-    e.set_defaults(func=cmd_evaluate)
+    with subcommand(
+        sub, "evaluate", "roll out a saved policy or an expert", cmd_evaluate, fmt, common
+    ) as e:
+        e.add_argument("--policy", default=None, help="policy file written by ckil train")
+        e.add_argument(
+            "--expert",
+            default=None,
+            help="evaluate an expert instead (zoo, heuristic, random, sb3:PATH)",
+        )
+        e.add_argument("--env", required=True, help="environment id or alias")
+        e.add_argument(
+            "--episodes", type=_POSITIVE, default=300, help="number of evaluation episodes"
+        )
+        e.add_argument(
+            "--seed", type=_SEED, default=10_000, help="episode i resets with seed SEED+i"
+        )
+        e.add_argument(
+            "--variant",
+            default="normal",
+            help="normal | start_shift (LunarLander, the paper's Table 2)",
+        )
+        e.add_argument(
+            "--sample", action="store_true", help="sample actions instead of taking the argmax"
+        )
+        e.add_argument(
+            "--n-envs", type=_POSITIVE, default=16, help="parallel environments per worker process"
+        )
+        e.add_argument(
+            "--workers",
+            type=_POSITIVE,
+            default=min(4, os.cpu_count() or 1),
+            help="worker processes (episodes split between them; numbers do not change)",
+        )
 
-    i = sub.add_parser(
+    with subcommand(
+        sub,
         "info",
-        help="versions, algorithms and environments; or describe a .npz / policy file",
-        formatter_class=fmt,
-    )
-    i.add_argument(
-        "file", nargs="?", default=None, help="dataset (.npz) or policy (.safetensors) to describe"
-    )
-    common(i)
-    i.set_defaults(func=cmd_info)
+        "versions, algorithms and environments; or describe a .npz / policy file",
+        cmd_info,
+        fmt,
+        common,
+    ) as i:
+        i.add_argument(
+            "file",
+            nargs="?",
+            default=None,
+            help="dataset (.npz) or policy (.safetensors) to describe",
+        )
 
-    q = sub.add_parser(
+    with subcommand(
+        sub,
         "quickstart",
-        help="collect CartPole demos, train, evaluate, plot (a few minutes)",
-        formatter_class=fmt,
-    )
-    q.add_argument("--out", default="ckil-quickstart", help="output folder")
-    q.add_argument(
-        "--algo", default="ckil", help="algorithm to train (default: CKIL, default configuration)"
-    )
-    q.add_argument("--episodes", type=_POSITIVE, default=3, help="expert demonstration episodes")
-    q.add_argument(
-        "--eval-episodes", type=_POSITIVE, default=100, help="evaluation episodes per policy"
-    )
-    q.add_argument("--seed", type=_SEED, default=0, help="seed for collection and training")
-    common(q)
-    q.set_defaults(func=cmd_quickstart)
+        "collect CartPole demos, train, evaluate, plot (a few minutes)",
+        cmd_quickstart,
+        fmt,
+        common,
+    ) as q:
+        q.add_argument("--out", default="ckil-quickstart", help="output folder")
+        q.add_argument(
+            "--algo",
+            default="ckil",
+            help="algorithm to train (default: CKIL, default configuration)",
+        )
+        q.add_argument(
+            "--episodes", type=_POSITIVE, default=3, help="expert demonstration episodes"
+        )
+        q.add_argument(
+            "--eval-episodes", type=_POSITIVE, default=100, help="evaluation episodes per policy"
+        )
+        q.add_argument("--seed", type=_SEED, default=0, help="seed for collection and training")
     for module in _EXTRA_COMMANDS:
         importlib.import_module(module).add_commands(sub, common, fmt)
     return p

@@ -8,12 +8,13 @@ import argparse
 import json
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 from ckil.fileio import json_default
 
-__all__ = ["configure_logging", "emit", "text_table"]
+__all__ = ["configure_logging", "emit", "subcommand", "text_table"]
 
 
 def emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
@@ -55,3 +56,21 @@ def configure_logging(quiet: bool = False) -> None:
     handler.setFormatter(logging.Formatter("%(message)s"))
     logger.addHandler(handler)
     logger.setLevel(logging.WARNING if quiet else logging.INFO)
+
+
+@contextmanager
+def subcommand(
+    sub: Any,
+    name: str,
+    help: str,
+    func: Callable[[argparse.Namespace], int],
+    formatter: type[argparse.HelpFormatter],
+    common: Callable[[argparse.ArgumentParser], None],
+) -> Iterator[argparse.ArgumentParser]:
+    """``with subcommand(sub, "train", "help", cmd_train, fmt, common) as p:`` adds a
+    subcommand, lets the block add its arguments, then adds the options every command has
+    (``common``: ``--json``, ``--no-progress``) and makes ``func`` its handler."""
+    p = sub.add_parser(name, help=help, formatter_class=formatter)
+    yield p
+    common(p)
+    p.set_defaults(func=func)

@@ -7,6 +7,7 @@ import json
 import sys
 from typing import Any
 
+from ckil.console import subcommand
 from ckil.errors import CkilError
 from ckil.fileio import check_output
 
@@ -81,66 +82,68 @@ def cmd_report(args: argparse.Namespace) -> int:
 def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
     from ckil.bench.config import profile_names
 
-    b = subparsers.add_parser(
+    with subcommand(
+        subparsers,
         "bench",
-        help="run a benchmark sweep (profile or TOML config), resumable",
-        formatter_class=formatter,
-    )
-    b.add_argument(
-        "--profile",
-        default=None,
-        help="shipped profile (default quick): " + ", ".join(profile_names()),
-    )
-    b.add_argument("--config", default=None, help="TOML sweep config (see docs/benchmark.md)")
-    b.add_argument(
-        "--results",
-        default=None,
-        help="results file (JSONL); default bench-NAME.jsonl. Rerunning resumes it",
-    )
-    b.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help="parallel worker processes (default 1; with --ray, the local instance's CPUs, default all)",
-    )
-    b.add_argument("--ray", action="store_true", help="run on a local Ray instance (ckil[ray])")
-    b.add_argument("--ray-address", default=None, help="join this Ray cluster (implies --ray)")
-    b.add_argument(
-        "--cache-dir",
-        default=None,
-        help="expert pool cache (default $CKIL_CACHE_DIR or ~/.cache/ckil)",
-    )
-    b.add_argument("--retry-failed", action="store_true", help="rerun runs recorded as failed")
-    common(b)
-    b.set_defaults(func=cmd_bench)
+        "run a benchmark sweep (profile or TOML config), resumable",
+        cmd_bench,
+        formatter,
+        common,
+    ) as b:
+        b.add_argument(
+            "--profile",
+            default=None,
+            help="shipped profile (default quick): " + ", ".join(profile_names()),
+        )
+        b.add_argument("--config", default=None, help="TOML sweep config (see docs/benchmark.md)")
+        b.add_argument(
+            "--results",
+            default=None,
+            help="results file (JSONL); default bench-NAME.jsonl. Rerunning resumes it",
+        )
+        b.add_argument(
+            "--workers",
+            type=int,
+            default=None,
+            help="parallel worker processes (default 1; with --ray, the local instance's CPUs, default all)",
+        )
+        b.add_argument("--ray", action="store_true", help="run on a local Ray instance (ckil[ray])")
+        b.add_argument("--ray-address", default=None, help="join this Ray cluster (implies --ray)")
+        b.add_argument(
+            "--cache-dir",
+            default=None,
+            help="expert pool cache (default $CKIL_CACHE_DIR or ~/.cache/ckil)",
+        )
+        b.add_argument("--retry-failed", action="store_true", help="rerun runs recorded as failed")
 
-    r = subparsers.add_parser(
+    with subcommand(
+        subparsers,
         "report",
-        help="figures, tables and a markdown report (beside the paper's numbers) from a results file",
-        formatter_class=formatter,
-    )
-    r.add_argument("results", help="results file written by ckil bench")
-    r.add_argument("--out", default=None, help="output folder (default bench-report)")
-    r.add_argument(
-        "--explain-with",
-        action="append",
-        metavar="RESULTS",
-        help="another results file whose configurations the explain-the-paper table also "
-        "searches (repeatable)",
-    )
-    r.add_argument(
-        "--bootstrap-seed",
-        type=int,
-        default=0,
-        help="seed of the statistics section's bootstrap generator (default 0)",
-    )
-    r.add_argument(
-        "--template",
-        default=None,
-        help="report template (generic, paper); default: the one the sweep's config named",
-    )
-    r.add_argument(
-        "--sections", default=None, help="comma-separated report sections instead of a template"
-    )
-    common(r)
-    r.set_defaults(func=cmd_report)
+        "figures, tables and a markdown report (beside the paper's numbers) from a results file",
+        cmd_report,
+        formatter,
+        common,
+    ) as r:
+        r.add_argument("results", help="results file written by ckil bench")
+        r.add_argument("--out", default=None, help="output folder (default bench-report)")
+        r.add_argument(
+            "--explain-with",
+            action="append",
+            metavar="RESULTS",
+            help="another results file whose configurations the explain-the-paper table also "
+            "searches (repeatable)",
+        )
+        r.add_argument(
+            "--bootstrap-seed",
+            type=int,
+            default=0,
+            help="seed of the statistics section's bootstrap generator (default 0)",
+        )
+        r.add_argument(
+            "--template",
+            default=None,
+            help="report template (generic, paper); default: the one the sweep's config named",
+        )
+        r.add_argument(
+            "--sections", default=None, help="comma-separated report sections instead of a template"
+        )

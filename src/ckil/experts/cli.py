@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ckil.console import emit, text_table
+from ckil.console import emit, subcommand, text_table
 
 __all__ = ["add_commands"]
 
@@ -122,61 +122,74 @@ def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
         formatter_class=formatter,
     )
     exsub = ex.add_subparsers(dest="experts_command", required=True, parser_class=type(ex))
-    t = exsub.add_parser(
+    with subcommand(
+        exsub,
         "train",
-        help="train a zoo expert with Stable-Baselines3 and RL-Zoo hyperparameters (resumable)",
-        formatter_class=formatter,
-    )
-    t.add_argument("env", help="CartPole-v1 | Acrobot-v1 | LunarLander-v3 (or an alias)")
-    t.add_argument(
-        "--workdir", default="ckil-experts", help="folder for checkpoints (resume reads them)"
-    )
-    t.add_argument(
-        "--out", default=None, help="folder for ENV.safetensors and ENV.json (default: workdir/ENV)"
-    )
-    t.add_argument("--seed", type=int, default=None, help="training seed (default: the config's)")
-    t.add_argument("--steps", type=int, default=None, help="total steps (default: the zoo's)")
-    t.add_argument(
-        "--checkpoint-every",
-        type=int,
-        default=None,
-        help="steps between checkpoints (default: 1/20 of the run)",
-    )
-    t.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
-    common(t)
-    t.set_defaults(func=cmd_experts_train)
+        "train a zoo expert with Stable-Baselines3 and RL-Zoo hyperparameters (resumable)",
+        cmd_experts_train,
+        formatter,
+        common,
+    ) as t:
+        t.add_argument("env", help="CartPole-v1 | Acrobot-v1 | LunarLander-v3 (or an alias)")
+        t.add_argument(
+            "--workdir", default="ckil-experts", help="folder for checkpoints (resume reads them)"
+        )
+        t.add_argument(
+            "--out",
+            default=None,
+            help="folder for ENV.safetensors and ENV.json (default: workdir/ENV)",
+        )
+        t.add_argument(
+            "--seed", type=int, default=None, help="training seed (default: the config's)"
+        )
+        t.add_argument("--steps", type=int, default=None, help="total steps (default: the zoo's)")
+        t.add_argument(
+            "--checkpoint-every",
+            type=int,
+            default=None,
+            help="steps between checkpoints (default: 1/20 of the run)",
+        )
+        t.add_argument("--no-resume", action="store_true", help="ignore an existing checkpoint")
 
-    m = exsub.add_parser(
+    with subcommand(
+        exsub,
         "measure",
-        help="re-measure a shipped expert (as collected: with its epsilon) and compare to its card",
-        formatter_class=formatter,
-    )
-    m.add_argument("env", help="environment id or alias")
-    m.add_argument("--episodes", type=int, default=300, help="episodes (seeds 10000, 10001, ...)")
-    m.add_argument(
-        "--write-card", default=None, metavar="DIR", help="heuristic experts: write ENV.json to DIR"
-    )
-    common(m)
-    m.set_defaults(func=cmd_experts_measure)
+        "re-measure a shipped expert (as collected: with its epsilon) and compare to its card",
+        cmd_experts_measure,
+        formatter,
+        common,
+    ) as m:
+        m.add_argument("env", help="environment id or alias")
+        m.add_argument(
+            "--episodes", type=int, default=300, help="episodes (seeds 10000, 10001, ...)"
+        )
+        m.add_argument(
+            "--write-card",
+            default=None,
+            metavar="DIR",
+            help="heuristic experts: write ENV.json to DIR",
+        )
 
-    ls = exsub.add_parser("list", help="cards of the shipped experts", formatter_class=formatter)
-    common(ls)
-    ls.set_defaults(func=cmd_experts_list)
+    with subcommand(
+        exsub, "list", "cards of the shipped experts", cmd_experts_list, formatter, common
+    ):
+        pass
 
-    p = subparsers.add_parser(
+    with subcommand(
+        subparsers,
         "pool",
-        help="build or load the paper's pool of expert trajectories (cached)",
-        formatter_class=formatter,
-    )
-    p.add_argument("env", help="environment id or alias")
-    p.add_argument("--expert", default="zoo", help="expert name (see ckil collect --help)")
-    p.add_argument("--episodes", type=int, default=1000, help="trajectories in the pool")
-    p.add_argument("--seed", type=int, default=0, help="episode i resets with seed SEED+i")
-    p.add_argument(
-        "--cache-dir",
-        default=None,
-        help="ckil cache folder; pools go to its pools/ (default: $CKIL_CACHE_DIR or ~/.cache/ckil)",
-    )
-    p.add_argument("--rebuild", action="store_true", help="rebuild even if cached")
-    common(p)
-    p.set_defaults(func=cmd_pool)
+        "build or load the paper's pool of expert trajectories (cached)",
+        cmd_pool,
+        formatter,
+        common,
+    ) as p:
+        p.add_argument("env", help="environment id or alias")
+        p.add_argument("--expert", default="zoo", help="expert name (see ckil collect --help)")
+        p.add_argument("--episodes", type=int, default=1000, help="trajectories in the pool")
+        p.add_argument("--seed", type=int, default=0, help="episode i resets with seed SEED+i")
+        p.add_argument(
+            "--cache-dir",
+            default=None,
+            help="ckil cache folder; pools go to its pools/ (default: $CKIL_CACHE_DIR or ~/.cache/ckil)",
+        )
+        p.add_argument("--rebuild", action="store_true", help="rebuild even if cached")
