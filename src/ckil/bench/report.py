@@ -49,7 +49,8 @@ import numpy as np
 from ckil.bench import paper
 from ckil.bench.store import read_rows
 from ckil.errors import CkilError
-from ckil.fileio import atomic_write_text, check_output, save_figure
+from ckil.fileio import atomic_write_text, check_output
+from ckil.plotting import pyplot, save_and_close
 from ckil.registries import registrar
 
 __all__ = [
@@ -121,13 +122,6 @@ def aggregate(
 
 
 # --------------------------------------------------------------------------- plotting
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _curve(
@@ -137,7 +131,7 @@ def _curve(
     refs: dict[str, Any] | None,
     ylabel: str,
 ) -> None:
-    colors = _plt().get_cmap("tab10")
+    colors = pyplot().get_cmap("tab10")
     taus: set[int] = set()
     for i, label in enumerate(order):
         pts = agg[label]
@@ -159,14 +153,6 @@ def _curve(
     ax.grid(alpha=0.3)
 
 
-def _save(fig: Any, path: Path) -> None:
-    fig.tight_layout()
-    try:
-        save_figure(fig, path, dpi=120)
-    finally:
-        _plt().close(fig)
-
-
 def _returns_plot(
     path: Path,
     title: str,
@@ -174,14 +160,14 @@ def _returns_plot(
     refs: dict[str, Any] | None,
     n_eval: int,
 ) -> None:
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 4.6))
     _curve(
         ax, agg, sorted(agg), refs, f"mean return per episode\n(over {n_eval} evaluation episodes)"
     )
     ax.set_title(title + " · band: ±1 std over repeats", fontsize=10)
     ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), framealpha=0.85)
-    _save(fig, path)
+    save_and_close(fig, path)
 
 
 _METRIC_LABELS = {"kl": "KL(expert ‖ learner), nats\n(mean over visited states)"}
@@ -197,7 +183,7 @@ def _metrics_plot(
     n_eval: int,
 ) -> None:
     """Return against τ, and one more panel per recorded metric (the metric panels first)."""
-    plt = _plt()
+    plt = pyplot()
     panels = [m for m, a in metrics.items() if a]
     if not panels:
         _returns_plot(path, title, agg_ret, refs, n_eval)
@@ -218,7 +204,7 @@ def _metrics_plot(
     ax.set_title(f"({chr(97 + len(panels))}) return (higher is better)", fontsize=10)
     ax.legend(fontsize=8)
     fig.suptitle(title.replace("\n", " · ") + " · band: ±1 std over repeats", fontsize=10)
-    _save(fig, path)
+    save_and_close(fig, path)
 
 
 def _metrics_table(

@@ -49,6 +49,7 @@ from ckil.bench import stats as st
 from ckil.bench.store import read_rows
 from ckil.errors import FormatError
 from ckil.fileio import save_figure
+from ckil.plotting import pyplot, save_and_close
 
 __all__ = [
     "PROTOCOL_EPISODES",
@@ -294,15 +295,6 @@ def _fmt(x: float | None, nd: int = 2) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
 
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 @dataclass
 class _Group:
     """The runs of one (source, experiment, variant, data) with their scores."""
@@ -378,7 +370,7 @@ def _groups(runs: Sequence[RunScore]) -> list[_Group]:
 
 
 def _colors(labels: Sequence[str]) -> dict[str, Any]:
-    cmap = _plt().get_cmap("tab10")
+    cmap = pyplot().get_cmap("tab10")
     return {lb: cmap(i % 10) for i, lb in enumerate(labels)}
 
 
@@ -415,7 +407,7 @@ def _paper_aggregate(g: _Group, envs: Sequence[str], col: str, tau: int) -> floa
 
 
 def _plot_aggregate(g: _Group, agg: dict[Any, Any], path: Path) -> None:
-    plt = _plt()
+    plt = pyplot()
     colors = _colors(g.labels)
     pcols = _paper_cols(g)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), sharey=True)
@@ -458,15 +450,7 @@ def _plot_aggregate(g: _Group, agg: dict[Any, Any], path: Path) -> None:
     axes[0].set_ylabel("normalised score\n(0 = random, 1 = expert)")
     axes[1].legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), framealpha=0.85)
     fig.suptitle(f"{g.title} · tasks: {', '.join(g.envs)}", fontsize=10)
-    _save(fig, path)
-
-
-def _save(fig: Any, path: Path) -> None:
-    fig.tight_layout()
-    try:
-        save_figure(fig, path, dpi=110)
-    finally:
-        _plt().close(fig)
+    save_and_close(fig, path, dpi=110)
 
 
 # ------------------------------------------------------------------------ profiles
@@ -478,7 +462,7 @@ def _thresholds(g: _Group) -> np.ndarray:
 
 
 def _plot_profiles(g: _Group, rng: np.random.Generator, reps: int, path: Path) -> None:
-    plt = _plt()
+    plt = pyplot()
     colors = _colors(g.labels)
     pcols = _paper_cols(g)
     thr = _thresholds(g)
@@ -559,7 +543,7 @@ def _poi(
 
 
 def _plot_poi(g: _Group, poi: dict[Any, Any], path: Path) -> None:
-    plt = _plt()
+    plt = pyplot()
     pairs = _pairs(g)
     colors = _colors(g.labels)
     fig, axes = plt.subplots(
@@ -588,7 +572,7 @@ def _plot_poi(g: _Group, poi: dict[Any, Any], path: Path) -> None:
         "(fraction of environments where its CKIL mean is higher)",
         fontsize=9,
     )
-    _save(fig, path)
+    save_and_close(fig, path, dpi=110)
 
 
 # ----------------------------------------------------------------- paired differences
