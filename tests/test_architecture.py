@@ -6,7 +6,18 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / "src" / "ckil"
 # The flow: a room may import the rooms before it in this list (and the side rooms).
 FLOW = ["data", "density", "algorithms", "evaluation", "experts", "bench", "quickstart", "cli"]
-SIDE = {"envs", "policies", "errors", "progress", "console", "registries", "fileio", "workers", "plotting", "__init__"}
+SIDE = {
+    "envs",
+    "policies",
+    "errors",
+    "progress",
+    "console",
+    "registries",
+    "fileio",
+    "workers",
+    "plotting",
+    "__init__",
+}
 
 
 def _imports(path: Path) -> list[tuple[int, str, list[str]]]:
