@@ -174,7 +174,7 @@ register_variant(EnvVariant("normal", lambda env: env, None, "the unmodified env
 register_variant(
     EnvVariant(
         "start_shift",
-        _start_shift,
+        lambda env, start_shift_x: _start_shift(env, start_shift_x),
         ("LunarLander-v3",),
         "LunarLander with the lander moved to the top-left at reset (the paper's Table 2)",
         options=("start_shift_x",),
