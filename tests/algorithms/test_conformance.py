@@ -146,11 +146,12 @@ def test_bad_config_errors(name):
     f = bounded[0]
     with pytest.raises(ConfigError, match=f"option '{f.name}' must be"):
         make_learner(name, **{f.name: "ten"})
-    # the same checks run in fit() for a learner built around a bad config
+    # the same checks run when the learner class is built directly
     cls = get_learner_class(name)
-    learner = cls(**{bounded[0].name: -1})
     with pytest.raises(ConfigError):
-        learner.fit(Dataset((Episode(np.zeros((3, 4)), [0, 1]),), 2))
+        cls(**{bounded[0].name: -1})
+    with pytest.raises(ConfigError, match="unknown option"):
+        cls(no_such_option=1)
     with pytest.raises(ConfigError, match="unknown preset"):
         make_learner(name, preset="no-such-preset")
 

@@ -1,17 +1,28 @@
 """The one learner interface every algorithm implements, its configs, and the registry.
 
-An algorithm is a :class:`Learner` subclass with
+An algorithm is a :class:`Learner` subclass (see docs/adding_an_algorithm.md) with
 
 * ``name``: the registry name (``--algo NAME``);
 * ``Config``: a frozen dataclass whose fields are built with :func:`option` (default, help
-  text, bounds). It is JSON-serialisable, validated by :func:`validate_config`, and the CLI
-  turns every field into a ``--flag``;
+  text, bounds), usually on the shared bases :class:`TrainConfig` (steps, batch_size, lr,
+  seed, log_every) and :class:`MLPConfig` (hidden, activation, normalize_obs). It is
+  JSON-serialisable, validated by :func:`validate_config`, and the CLI turns every field
+  into a ``--flag``;
 * ``presets``: named partial configs (for example ``"paper"``);
-* ``_fit(transitions, rng, progress) -> (policy, TrainingLog)``: the algorithm itself.
+* the update contract: ``init_state(data, cfg, runs)`` builds the networks, optimisers and
+  precomputed statistics of R runs (R = 1 for :meth:`Learner.fit`), ``update(state, batch,
+  step)`` is one gradient step that returns its loss terms, ``stages(state, cfg)`` names the
+  training phases (by default one, ``"train"``, of ``cfg.steps`` updates), and
+  ``policies(state, cfg)`` reads out each run's policy. The engine
+  (:mod:`ckil.algorithms.engine`) owns minibatch sampling, logging, divergence checks,
+  progress bars and callbacks.
 
-Following scikit-learn, ``__init__`` only stores the config; :meth:`Learner.fit` validates it,
-seeds torch locally (no global seeding: the global RNG state is restored afterwards),
-trains, stores ``policy_`` and ``log_`` and returns a :class:`FitResult`.
+``__init__`` builds and validates the config (unknown names and bad values raise
+:class:`~ckil.errors.ConfigError` at once); :meth:`Learner.fit` never changes it. Fitting
+seeds torch locally (no global seeding: the global RNG state is restored afterwards), trains,
+stores ``policy_`` and ``log_`` and returns a :class:`FitResult`. :meth:`Learner.fit_many`
+trains R runs (R datasets, R seeds) in one batched model where the learner allows it
+(``batchable``), with the same per-run results as R separate fits up to float rounding.
 """
 
 from __future__ import annotations
@@ -21,9 +32,9 @@ import dataclasses
 import importlib
 import math
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, TypeVar
 
 import numpy as np
 
@@ -31,17 +42,32 @@ from ckil.data.episodes import Dataset
 from ckil.data.transitions import Transitions, to_transitions
 from ckil.errors import CkilError, ConfigError, DataError, DivergenceError
 
+if TYPE_CHECKING:
+    from torch import Tensor
+
+    from ckil.algorithms.engine import Batch, Callback, Runs, Stage
+    from ckil.policies import MLPPolicy, TabularPolicy
+
+CfgT = TypeVar("CfgT")
+C = TypeVar("C", bound="RunConfig")
+S = TypeVar("S")
+
 __all__ = [
     "FitResult",
     "Learner",
+    "MLPConfig",
+    "RunConfig",
+    "TrainConfig",
     "TrainingLog",
     "as_transitions",
     "available_algorithms",
+    "build_config",
     "check_bounded",
     "config_from_dict",
     "config_to_dict",
     "get_learner_class",
     "make_learner",
+    "normalize_options",
     "option",
     "train_loop",
     "validate_config",
@@ -122,33 +148,92 @@ def _check_value(algo: str, f: dataclasses.Field[Any], v: Any) -> Any:
     return v
 
 
-def validate_config(cfg: Any, algo: str = "config") -> Any:
+def validate_config(cfg: CfgT, algo: str = "config") -> CfgT:
     """Check every field's type, bounds and choices; return a normalised copy."""
     values = {}
-    for f in dataclasses.fields(cfg):
+    for f in dataclasses.fields(cfg):  # type: ignore[arg-type]
         values[f.name] = _check_value(algo, f, getattr(cfg, f.name))
-    out = dataclasses.replace(cfg, **values)
+    out = dataclasses.replace(cfg, **values)  # type: ignore[type-var]
     check = getattr(out, "check", None)
     if check is not None:
         check()
     return out
 
 
-def config_to_dict(cfg: Any) -> dict[str, Any]:
+def config_to_dict(cfg: object) -> dict[str, Any]:
     """JSON-ready dict of a config (tuples become lists)."""
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()}
+    return {
+        f.name: (list(v) if isinstance(v := getattr(cfg, f.name), tuple) else v)
+        for f in dataclasses.fields(cfg)  # type: ignore[arg-type]
+    }
 
 
-def config_from_dict(cls: type, d: Mapping[str, Any], algo: str = "config") -> Any:
-    """Build and validate ``cls`` from a dict, refusing unknown keys by name."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
+def normalize_options(d: Mapping[str, Any]) -> dict[str, Any]:
+    """Options as read from TOML, JSON or the CLI, in config form: lists become tuples."""
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+
+
+def check_known_options(cls: type, names: Iterable[str], algo: str = "config") -> None:
+    """Refuse option names that ``cls`` (a config dataclass) does not have, by name."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(names) - known)
     if unknown:
         raise ConfigError(
-            f"{algo}: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}"
+            f"{algo}: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
         )
-    vals = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
-    return validate_config(cls(**vals), algo)
+
+
+def build_config(
+    cls: type[CfgT],
+    base: object | Mapping[str, Any] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    algo: str = "config",
+) -> CfgT:
+    """``cls`` from a base (an instance, a dict or nothing) and overrides: unknown names
+    refused, lists turned into tuples, every value validated."""
+    if base is None:
+        values: dict[str, Any] = {}
+    elif isinstance(base, Mapping):
+        values = dict(base)
+    elif dataclasses.is_dataclass(base) and not isinstance(base, type):
+        values = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
+    else:
+        raise ConfigError(f"{algo}: expected a config or a dict of options, got {base!r}")
+    values.update(overrides or {})
+    check_known_options(cls, values, algo)
+    return validate_config(cls(**normalize_options(values)), algo)
+
+
+def config_from_dict(cls: type[CfgT], d: Mapping[str, Any], algo: str = "config") -> CfgT:
+    """Build and validate ``cls`` from a dict, refusing unknown keys by name."""
+    return build_config(cls, d, None, algo)
+
+
+# ----------------------------------------------------------------------- shared bases
+@dataclass(frozen=True)
+class RunConfig:
+    """Fields every learner has: the seed and the logging interval."""
+
+    log_every: int = option(100, "log the loss terms every this many updates", low=1)
+    seed: int = option(0, "seed for initialisation and minibatch sampling", low=0)
+
+
+@dataclass(frozen=True)
+class TrainConfig(RunConfig):
+    """A gradient-trained learner's budget: updates, minibatch size, Adam learning rate."""
+
+    lr: float = option(1e-3, "Adam learning rate", low=0, low_open=True)
+    batch_size: int = option(64, "minibatch size (capped at the number of transitions)", low=1)
+    steps: int = option(10_000, "number of gradient updates", low=1)
+
+
+@dataclass(frozen=True)
+class MLPConfig:
+    """An MLP over (optionally standardised) observations."""
+
+    hidden: tuple[int, ...] = option((64, 64), "hidden layer sizes of the MLP")
+    activation: str = option("elu", "hidden activation", choices=("elu", "relu", "tanh"))
+    normalize_obs: bool = option(True, "standardise observations with the data's mean and std")
 
 
 # ------------------------------------------------------------------------ training log
@@ -176,7 +261,7 @@ class TrainingLog:
 class FitResult:
     """What :meth:`Learner.fit` returns: the policy, its training log and the wall time."""
 
-    policy: Any
+    policy: MLPPolicy | TabularPolicy
     log: TrainingLog
     wall_time_s: float
 
@@ -279,52 +364,172 @@ def batch_indices(rng: np.random.Generator, n: int, batch_size: int) -> np.ndarr
 
 
 # --------------------------------------------------------------------------- learners
-class Learner:
-    """Base of every algorithm (see the module docstring)."""
+class Learner(Generic[C, S]):
+    """Base of every algorithm (see the module docstring and docs/adding_an_algorithm.md).
+
+    Type parameters: ``C`` the config dataclass, ``S`` the training state.
+    """
 
     name: ClassVar[str] = ""
-    Config: ClassVar[type] = object
-    presets: ClassVar[dict[str, dict[str, Any]]] = {}
+    Config: ClassVar[type[Any]] = RunConfig
+    presets: ClassVar[Mapping[str, Mapping[str, Any]]] = {}
+    #: whether :meth:`fit_many` may train several runs in one batched model
+    batchable: ClassVar[bool] = False
 
-    def __init__(self, config: Any = None, **overrides: Any) -> None:
-        if config is None:
-            config = self.Config()
-        elif isinstance(config, Mapping):
-            config = self.Config(
-                **{k: (tuple(v) if isinstance(v, list) else v) for k, v in config.items()}
-            )
-        if overrides:
-            config = dataclasses.replace(config, **overrides)
-        self.config = config
+    def __init__(self, config: C | Mapping[str, Any] | None = None, **overrides: Any) -> None:
+        self.config: C = build_config(self.Config, config, overrides, self.name)
 
     @classmethod
-    def from_preset(cls, preset: str, **overrides: Any) -> Learner:
+    def from_preset(cls, preset: str, **overrides: Any) -> Learner[C, S]:
         if preset not in cls.presets:
             known = ", ".join(sorted(cls.presets)) or "none"
             raise ConfigError(f"{cls.name}: unknown preset {preset!r}; known: {known}")
-        return cls(cls.Config(**{**cls.presets[preset], **overrides}))
+        return cls({**cls.presets[preset], **overrides})
 
-    def fit(self, data: Dataset | Transitions, *, progress: bool = False) -> FitResult:
+    # ------------------------------------------------------------ the contract
+    def init_state(self, data: Sequence[Transitions], cfg: C, runs: Runs) -> S:
+        """Networks, optimisers and precomputed statistics of ``len(runs)`` runs, run r on
+        ``data[r]`` (initialised from ``runs``' per-run generators)."""
+        raise CkilError(f"{type(self).__name__} does not implement init_state")
+
+    def update(self, state: S, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        """One gradient step of every run on ``batch`` (tensors ``(R, B, ...)``); returns
+        the loss terms as ``(R,)`` tensors."""
+        raise CkilError(f"{type(self).__name__} does not implement update")
+
+    def stages(self, state: S, cfg: C) -> Iterator[Stage[S]]:
+        """The training phases, in order. Default: one stage ``"train"`` of ``cfg.steps``
+        updates on minibatches of ``cfg.batch_size`` rows of ``state.data``."""
+        from ckil.algorithms.engine import Stage
+
+        yield Stage(
+            "train",
+            int(getattr(cfg, "steps")),  # noqa: B009 (a TrainConfig field)
+            self.update,
+            getattr(state, "data"),  # noqa: B009
+            int(getattr(cfg, "batch_size")),  # noqa: B009
+            self.limits(cfg),
+        )
+
+    def limits(self, cfg: C) -> dict[str, float]:
+        """Largest ``|value|`` per loss term before training stops as diverged."""
+        return {}
+
+    def policies(self, state: S, cfg: C) -> Sequence[MLPPolicy | TabularPolicy]:
+        """Each run's trained policy."""
+        raise CkilError(f"{type(self).__name__} does not implement policies")
+
+    def group_key(self, data: Transitions, cfg: C) -> Hashable:
+        """Runs with equal keys may share a batched model (:meth:`fit_many`). The default,
+        the effective minibatch size, suits learners that sample ``cfg.batch_size`` rows of
+        the transitions."""
+        return min(int(getattr(cfg, "batch_size", len(data))), len(data))
+
+    # ----------------------------------------------------------------- fitting
+    def fit(
+        self,
+        data: Dataset | Transitions,
+        *,
+        progress: bool = False,
+        callbacks: Sequence[Callback] = (),
+    ) -> FitResult:
         """Validate the config and data, train, and return a :class:`FitResult`."""
-        self.config = validate_config(self.config, self.name)
+        cfg = validate_config(self.config, self.name)
+        trans = self._checked(data)
+        legacy = getattr(self, "_fit", None)
+        if legacy is not None:  # learners not yet on the update contract
+            rng = np.random.default_rng(cfg.seed)
+            t0 = time.perf_counter()
+            with torch_seed(cfg.seed):
+                policy, log = legacy(trans, rng, progress)
+            wall = time.perf_counter() - t0
+            policy.algo = self.name
+            policy.config = config_to_dict(cfg)
+            result = FitResult(policy, log, wall)
+        else:
+            result = self._train([trans], [cfg.seed], cfg, progress, callbacks)[0]
+        self.policy_, self.log_ = result.policy, result.log
+        return result
+
+    def fit_many(
+        self,
+        datasets: Sequence[Dataset | Transitions],
+        seeds: Sequence[int] | None = None,
+        *,
+        progress: bool = False,
+        callbacks: Sequence[Callback] = (),
+    ) -> list[FitResult]:
+        """Fit run r on ``datasets[r]`` with seed ``seeds[r]`` (default ``config.seed + r``).
+
+        A ``batchable`` learner trains runs that agree on :meth:`group_key` in one batched
+        model; each result equals ``fit`` with that seed up to float rounding, and its
+        ``wall_time_s`` is the group's wall time divided by the group size. Other learners
+        fit the runs one after another.
+        """
+        cfg = validate_config(self.config, self.name)
+        data = [self._checked(d) for d in datasets]
+        seeds = list(seeds) if seeds is not None else [cfg.seed + r for r in range(len(data))]
+        if len(seeds) != len(data):
+            raise ConfigError(f"{self.name}: {len(data)} datasets but {len(seeds)} seeds")
+        for s in seeds:
+            build_config(self.Config, cfg, {"seed": s}, self.name)
+        out: list[FitResult | None] = [None] * len(data)
+        if not self.batchable or getattr(self, "_fit", None) is not None:
+            for r, (d, s) in enumerate(zip(data, seeds, strict=True)):
+                one = build_config(self.Config, cfg, {"seed": s}, self.name)
+                out[r] = type(self)(one).fit(d, progress=progress, callbacks=callbacks)
+            return [r for r in out if r is not None]
+        groups: dict[Hashable, list[int]] = {}
+        for r, d in enumerate(data):
+            groups.setdefault(self.group_key(d, cfg), []).append(r)
+        for members in groups.values():
+            results = self._train(
+                [data[r] for r in members], [seeds[r] for r in members], cfg, progress, callbacks
+            )
+            for r, res in zip(members, results, strict=True):
+                out[r] = res
+        return [r for r in out if r is not None]
+
+    def _checked(self, data: Dataset | Transitions) -> Transitions:
         trans = as_transitions(data)
         if len(trans) == 0:
             raise DataError(f"{self.name}: the data holds no transitions")
-        seed = int(getattr(self.config, "seed", 0))
-        rng = np.random.default_rng(seed)
-        t0 = time.perf_counter()
-        with torch_seed(seed):
-            policy, log = self._fit(trans, rng, progress)
-        wall = time.perf_counter() - t0
-        policy.algo = self.name
-        policy.config = config_to_dict(self.config)
-        self.policy_, self.log_ = policy, log
-        return FitResult(policy, log, wall)
+        return trans
 
-    def _fit(
-        self, data: Transitions, rng: np.random.Generator, progress: bool
-    ) -> tuple[Any, TrainingLog]:
-        raise CkilError(f"{type(self).__name__} does not implement _fit")
+    def _train(
+        self,
+        data: Sequence[Transitions],
+        seeds: Sequence[int],
+        cfg: C,
+        progress: bool,
+        callbacks: Sequence[Callback],
+    ) -> list[FitResult]:
+        """Train the runs together: state, stages, policies (the engine's loop)."""
+        from ckil.algorithms.engine import Runs, run_stages
+
+        runs = Runs(tuple(int(s) for s in seeds))
+        t0 = time.perf_counter()
+        with torch_seed(runs.seeds[0]):
+            state = self.init_state(data, cfg, runs)
+            run_stages(
+                self.name,
+                self.stages(state, cfg),
+                state,
+                runs,
+                log_every=cfg.log_every,
+                progress=progress,
+                callbacks=callbacks,
+            )
+            policies = self.policies(state, cfg)
+        wall = (time.perf_counter() - t0) / len(runs)
+        out = []
+        for policy, log, seed in zip(policies, runs.logs, runs.seeds, strict=True):
+            policy.algo = self.name
+            policy.config = config_to_dict(build_config(self.Config, cfg, {"seed": seed}))
+            if len(runs) > 1:
+                log.info["batched_runs"] = len(runs)
+            out.append(FitResult(policy, log, wall))
+        return out
 
 
 # --------------------------------------------------------------------------- registry
@@ -352,7 +557,7 @@ def available_algorithms() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def get_learner_class(name: str) -> type[Learner]:
+def get_learner_class(name: str) -> type[Learner[Any, Any]]:
     key = name.lower().replace("-", "_")
     if key not in _REGISTRY:
         raise CkilError(
@@ -362,16 +567,9 @@ def get_learner_class(name: str) -> type[Learner]:
     return getattr(importlib.import_module(mod), cls)  # type: ignore[no-any-return]
 
 
-def make_learner(name: str, preset: str | None = None, **overrides: Any) -> Learner:
+def make_learner(name: str, preset: str | None = None, **overrides: Any) -> Learner[Any, Any]:
     """Build a learner by registry name, optionally from a preset, with overrides; the config
     is validated now so that mistakes surface before any training."""
     cls = get_learner_class(name)
-    names = {f.name for f in dataclasses.fields(cls.Config)}
-    unknown = sorted(set(overrides) - names)
-    if unknown:
-        raise ConfigError(
-            f"{cls.name}: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}"
-        )
-    learner = cls.from_preset(preset, **overrides) if preset else cls(**overrides)
-    learner.config = validate_config(learner.config, cls.name)
-    return learner
+    check_known_options(cls.Config, overrides, cls.name)
+    return cls.from_preset(preset, **overrides) if preset else cls(**overrides)

@@ -11,58 +11,72 @@ setting. Readout: argmax of the logits (deterministic evaluation).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
 
-from ckil.algorithms.base import (
-    Learner,
-    TrainingLog,
-    batch_indices,
-    mlp_policy_for,
-    option,
-    train_loop,
-)
+from ckil.algorithms.base import Learner, MLPConfig, TrainConfig
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP
 from ckil.data.transitions import Transitions
+from ckil.policies import MLPPolicy
+
+__all__ = ["BC", "BCConfig", "bc_loss"]
 
 
 @dataclass(frozen=True)
-class BCConfig:
-    hidden: tuple[int, ...] = option((64, 64), "hidden layer sizes of the policy MLP")
-    activation: str = option("elu", "hidden activation", choices=("elu", "relu", "tanh"))
-    lr: float = option(1e-3, "Adam learning rate", low=0, low_open=True)
-    batch_size: int = option(64, "minibatch size (capped at the number of transitions)", low=1)
-    steps: int = option(10_000, "number of gradient updates", low=1)
-    normalize_obs: bool = option(True, "standardise observations with the data's mean and std")
-    log_every: int = option(100, "log the loss every this many updates", low=1)
-    seed: int = option(0, "seed for initialisation and minibatch sampling", low=0)
+class BCConfig(TrainConfig, MLPConfig):
+    pass
 
 
-class BC(Learner):
+def bc_loss(logits: Tensor, actions: Tensor) -> Tensor:
+    """Per-run mean cross-entropy: ``logits`` ``(R, B, A)``, ``actions`` ``(R, B)`` -> ``(R,)``."""
+    r, b, k = logits.shape
+    return (
+        F.cross_entropy(logits.reshape(r * b, k), actions.reshape(r * b), reduction="none")
+        .view(r, b)
+        .mean(dim=1)
+    )
+
+
+@dataclass
+class BCState:
+    net: StackedMLP
+    opt: torch.optim.Optimizer
+    data: RunData
+    mlp: MLPRuns
+
+
+class BC(Learner[BCConfig, BCState]):
     name = "bc"
     Config = BCConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": {"normalize_obs": False}}
+    batchable = True
 
-    def _fit(
-        self, data: Transitions, rng: np.random.Generator, progress: bool
-    ) -> tuple[Any, TrainingLog]:
-        import torch
-        import torch.nn.functional as F
+    def init_state(self, data: Sequence[Transitions], cfg: BCConfig, runs: Runs) -> BCState:
+        mlp = MLPRuns.build(data, cfg, runs)
+        return BCState(
+            mlp.net,
+            torch.optim.Adam(mlp.net.parameters(), lr=cfg.lr),
+            RunData.stack(
+                [
+                    {"s": mlp.normalized(r, d.states), "a": torch.as_tensor(d.actions)}
+                    for r, d in enumerate(data)
+                ]
+            ),
+            mlp,
+        )
 
-        c: BCConfig = self.config
-        policy = mlp_policy_for(data, c)
-        opt = torch.optim.Adam(policy.net.parameters(), lr=c.lr)
-        s = torch.as_tensor(data.states, dtype=torch.float32)
-        a = torch.as_tensor(data.actions, dtype=torch.long)
+    def update(self, state: BCState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        assert batch is not None
+        loss = bc_loss(state.net(batch["s"]), batch["a"])
+        state.opt.zero_grad()
+        loss.sum().backward()
+        state.opt.step()
+        return {"loss": loss}
 
-        def step(t: int) -> dict[str, float]:
-            idx = torch.as_tensor(batch_indices(rng, len(data), c.batch_size))
-            loss = F.cross_entropy(policy.logits_t(s[idx]), a[idx])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            return {"loss": loss.item()}
-
-        log = train_loop(self.name, c.steps, step, log_every=c.log_every, progress=progress)
-        return policy, log
+    def policies(self, state: BCState, cfg: BCConfig) -> list[MLPPolicy]:
+        return state.mlp.policies()

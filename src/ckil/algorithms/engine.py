@@ -1,0 +1,432 @@
+"""The training engine: what every gradient-trained learner shares.
+
+A learner (:class:`ckil.algorithms.base.Learner`) describes *what* one gradient step does;
+this module does the rest, the same way for every algorithm:
+
+* :class:`Runs`: the R runs trained together (R = 1 for :meth:`Learner.fit`): their seeds,
+  one numpy generator and one torch generator per run, and one :class:`TrainingLog` each.
+  Networks are initialised per run under that run's torch generator, so a run's initial
+  weights, minibatches and noise depend on its own seed only.
+* :class:`RunData`: per-run sample sets stacked on a run axis; :meth:`RunData.sample` draws
+  each run's minibatch indices from its own generator (uniform, with replacement).
+* :class:`StackedMLP`: R independent MLPs whose parameters carry a leading run axis; a
+  forward pass is one batched matmul per layer. One Adam over the stacked parameters is R
+  independent Adams (Adam is elementwise and nothing couples the runs).
+* :class:`Stage`: a named training phase (``steps`` calls of ``update``); multi-stage
+  methods are a sequence of stages.
+* :func:`run_stage`: the loop. It samples, calls ``update(state, batch, step)``, and reads the
+  returned loss terms only every ``log_every`` steps and at the last step (one host read per
+  log point, no per-step ``.item()``); there it checks that every term is finite and that the
+  bounded terms stay within their limits (:class:`~ckil.errors.DivergenceError` naming the
+  run and the term), appends them to each run's log, calls the callbacks and updates the
+  progress bar. A non-finite value persists in the parameters, so a divergence between two
+  log points is caught at the next one.
+
+Everything here works on a run axis; a learner written once against it trains one run or
+many.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ckil.errors import DivergenceError
+
+__all__ = [
+    "Batch",
+    "LogEvent",
+    "MLPRuns",
+    "RunData",
+    "Runs",
+    "StackedMLP",
+    "Stage",
+    "run_stage",
+    "wmean",
+]
+
+S = TypeVar("S")
+T = TypeVar("T")
+
+Batch = dict[str, Tensor]
+"""A minibatch: every tensor has shape ``(R, B, ...)`` (run axis first)."""
+
+
+# ------------------------------------------------------------------------------ runs
+@dataclass
+class Runs:
+    """The runs trained together: seeds, per-run generators and logs."""
+
+    seeds: tuple[int, ...]
+    rngs: list[np.random.Generator] = field(init=False)
+    generators: list[torch.Generator] = field(init=False)
+    logs: list[Any] = field(init=False)
+
+    def __post_init__(self) -> None:
+        from ckil.algorithms.base import TrainingLog
+
+        self.rngs = [np.random.default_rng(int(s)) for s in self.seeds]
+        self.generators = [torch.Generator().manual_seed(int(s)) for s in self.seeds]
+        self.logs = [TrainingLog() for _ in self.seeds]
+
+    def __len__(self) -> int:
+        return len(self.seeds)
+
+    def build(self, fn: Callable[[], T]) -> list[T]:
+        """Call ``fn`` once per run with torch's global generator set to that run's generator
+        (module initialisation uses the global one), and advance the run's generator by what
+        ``fn`` drew; the global state is restored afterwards."""
+        out = []
+        for g in self.generators:
+            with torch.random.fork_rng(devices=[]):
+                torch.set_rng_state(g.get_state())
+                out.append(fn())
+                g.set_state(torch.get_rng_state())
+        return out
+
+    def info(self, key: str, values: Sequence[Any]) -> None:
+        """Set ``log.info[key]`` of run r to ``values[r]``."""
+        for log, v in zip(self.logs, values, strict=True):
+            log.info[key] = v
+
+    def randn(self, shape: Sequence[int]) -> Tensor:
+        """``(R, *shape)`` standard normals, run r from its own generator."""
+        return torch.stack([torch.randn(*shape, generator=g) for g in self.generators])
+
+    def rand(self, shape: Sequence[int]) -> Tensor:
+        """``(R, *shape)`` Uniform(0, 1), run r from its own generator."""
+        return torch.stack([torch.rand(*shape, generator=g) for g in self.generators])
+
+
+# -------------------------------------------------------------------------- run data
+@dataclass
+class RunData:
+    """Per-run sample sets stacked on a run axis: tensors ``(R, N_max, ...)`` (shorter runs
+    padded with their first row, never drawn) and each run's size."""
+
+    tensors: dict[str, Tensor]
+    sizes: tuple[int, ...]
+
+    @classmethod
+    def stack(cls, per_run: Sequence[Mapping[str, np.ndarray | Tensor]]) -> RunData:
+        sizes = tuple(len(next(iter(d.values()))) for d in per_run)
+        n_max = max(sizes)
+        out: dict[str, Tensor] = {}
+        for key in per_run[0]:
+            rows = []
+            for d, n in zip(per_run, sizes, strict=True):
+                x = torch.as_tensor(d[key])
+                if n < n_max:
+                    x = torch.cat([x, x[:1].expand(n_max - n, *x.shape[1:])])
+                rows.append(x)
+            out[key] = torch.stack(rows)
+        return cls(out, sizes)
+
+    def batch_size(self, requested: int) -> int:
+        """The minibatch size every run uses: ``requested`` capped at the sizes (runs of a
+        batch must agree; :meth:`Learner.fit_many` groups them so that they do)."""
+        sizes = {min(int(requested), n) for n in self.sizes}
+        if len(sizes) != 1:
+            raise ValueError(f"runs disagree on the minibatch size: {sorted(sizes)}")
+        return sizes.pop()
+
+    def sample(self, rngs: Sequence[np.random.Generator], batch_size: int) -> Batch:
+        """Each run's ``min(batch_size, n_r)`` indices from its own generator, with
+        replacement, and the rows they select."""
+        b = self.batch_size(batch_size)
+        idx = torch.as_tensor(
+            np.stack([rng.integers(0, n, size=b) for rng, n in zip(rngs, self.sizes, strict=True)])
+        )
+        if idx.shape[0] == 1:
+            return {k: v[0][idx[0]][None] for k, v in self.tensors.items()}
+        runs = torch.arange(idx.shape[0])[:, None]
+        return {k: v[runs, idx] for k, v in self.tensors.items()}
+
+
+def wmean(x: Tensor) -> Tensor:
+    """Mean over the batch axis (axis 1) of ``(R, B, ...)`` per-sample values: ``(R, ...)``."""
+    return x.mean(dim=1)
+
+
+# ----------------------------------------------------------------------- stacked MLP
+_ACT: dict[str, Callable[[Tensor], Tensor]] = {"relu": F.relu, "elu": F.elu, "tanh": torch.tanh}
+
+
+class StackedMLP:
+    """R MLPs ``Linear -> act -> ... -> Linear`` with parameters stacked on a run axis.
+
+    Weights are ``(R, out, in)`` (``nn.Linear``'s layout), biases ``(R, out)``. Input
+    ``(R, B, in)`` gives ``(R, B, out)``; with R = 1 each layer is ``F.linear`` (what
+    ``nn.Linear`` computes), otherwise one ``baddbmm`` per layer.
+    """
+
+    def __init__(self, weights: list[Tensor], biases: list[Tensor], activation: str) -> None:
+        self.weights = weights
+        self.biases = biases
+        self.activation = activation
+        self._act = _ACT[activation]
+
+    @classmethod
+    def from_modules(cls, modules: Sequence[nn.Module], activation: str) -> StackedMLP:
+        """Stack R ``nn.Sequential`` MLPs of equal shape (e.g. from :func:`build_mlp`)."""
+        linears = [[m for m in mod.modules() if isinstance(m, nn.Linear)] for mod in modules]
+        ws = [
+            torch.stack([ls[i].weight.detach() for ls in linears]).requires_grad_(True)
+            for i in range(len(linears[0]))
+        ]
+        bs = [
+            torch.stack([ls[i].bias.detach() for ls in linears]).requires_grad_(True)
+            for i in range(len(linears[0]))
+        ]
+        return cls(ws, bs, activation)
+
+    @classmethod
+    def build(
+        cls,
+        runs: Runs,
+        in_dim: int,
+        out_dim: int,
+        hidden: Sequence[int],
+        activation: str,
+    ) -> StackedMLP:
+        """R freshly initialised MLPs (PyTorch's default init), run r from its generator."""
+        from ckil.policies import build_mlp
+
+        return cls.from_modules(
+            runs.build(lambda: build_mlp(in_dim, out_dim, hidden, activation)), activation
+        )
+
+    def parameters(self) -> list[Tensor]:
+        return [p for pair in zip(self.weights, self.biases, strict=True) for p in pair]
+
+    @property
+    def linear_weights(self) -> list[Tensor]:
+        return self.weights
+
+    def __call__(self, x: Tensor) -> Tensor:
+        last = len(self.weights) - 1
+        if x.shape[0] == 1:
+            h = x[0]
+            for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+                h = F.linear(h, w[0], b[0])
+                if i < last:
+                    h = self._act(h)
+            return h[None]
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.baddbmm(b[:, None, :], x, w.transpose(1, 2))
+            if i < last:
+                x = self._act(x)
+        return x
+
+    def module(self, r: int) -> nn.Sequential:
+        """Run r's network as a plain ``nn.Sequential`` (a copy, for its policy)."""
+        from ckil.policies import build_mlp
+
+        sizes = [int(w.shape[1]) for w in self.weights]
+        net = build_mlp(int(self.weights[0].shape[2]), sizes[-1], sizes[:-1], self.activation)
+        linears = [m for m in net.modules() if isinstance(m, nn.Linear)]
+        with torch.no_grad():
+            for lin, w, b in zip(linears, self.weights, self.biases, strict=True):
+                lin.weight.copy_(w[r])
+                lin.bias.copy_(b[r])
+        return net
+
+    def copy(self) -> StackedMLP:
+        """A detached copy (a target network)."""
+        return StackedMLP(
+            [w.detach().clone() for w in self.weights],
+            [b.detach().clone() for b in self.biases],
+            self.activation,
+        )
+
+    def load(self, other: StackedMLP) -> None:
+        """Copy ``other``'s values into these parameters (in place)."""
+        with torch.no_grad():
+            for p, q in zip(self.parameters(), other.parameters(), strict=True):
+                p.copy_(q)
+
+
+@dataclass
+class MLPRuns:
+    """R MLP policies being trained: the stacked network and each run's input
+    standardisation (what :class:`~ckil.policies.MLPPolicy` applies before its net)."""
+
+    net: StackedMLP
+    obs_dim: int
+    n_actions: int
+    hidden: tuple[int, ...]
+    activation: str
+    means: list[Tensor]
+    stds: list[Tensor]
+    temperature: float = 1.0
+
+    @classmethod
+    def build(
+        cls,
+        data: Sequence[Any],
+        cfg: Any,
+        runs: Runs,
+        *,
+        temperature: float = 1.0,
+        standardize: bool | None = None,
+        stats_states: Sequence[np.ndarray] | None = None,
+    ) -> MLPRuns:
+        """The policy MLPs a config describes (``hidden``, ``activation``,
+        ``normalize_obs``) for each run's data (``Transitions``); inputs standardised with
+        the run's states (or ``stats_states[r]``) when asked."""
+        from ckil.algorithms.base import obs_stats
+
+        d0 = data[0]
+        on = cfg.normalize_obs if standardize is None else standardize
+        means, stds = [], []
+        for r, d in enumerate(data):
+            states = d.states if stats_states is None else stats_states[r]
+            m, s = obs_stats(states) if on else (np.zeros(d.obs_dim), np.ones(d.obs_dim))
+            means.append(torch.as_tensor(m, dtype=torch.float32))
+            stds.append(torch.as_tensor(s, dtype=torch.float32))
+        hidden = tuple(int(h) for h in cfg.hidden)
+        net = StackedMLP.build(runs, d0.obs_dim, d0.n_actions, hidden, cfg.activation)
+        return cls(net, d0.obs_dim, d0.n_actions, hidden, cfg.activation, means, stds, temperature)
+
+    def normalized(self, r: int, states: np.ndarray) -> Tensor:
+        """Run r's network inputs for ``states`` (float32, as the policy computes them)."""
+        return (torch.as_tensor(states, dtype=torch.float32) - self.means[r]) / self.stds[r]
+
+    def policies(self, net: StackedMLP | None = None) -> list[Any]:
+        """Each run's :class:`~ckil.policies.MLPPolicy` (of ``net``, default the trained one)."""
+        from ckil.policies import MLPPolicy
+
+        net = self.net if net is None else net
+        return [
+            MLPPolicy(
+                self.obs_dim,
+                self.n_actions,
+                self.hidden,
+                self.activation,
+                self.means[r].numpy(),
+                self.stds[r].numpy(),
+                temperature=self.temperature,
+                net=net.module(r),
+            )
+            for r in range(len(self.means))
+        ]
+
+
+# ------------------------------------------------------------------------- the loop
+@dataclass(frozen=True)
+class LogEvent:
+    """What a callback receives at every log point: the stage, the update index and each
+    run's terms (``terms[r]``)."""
+
+    stage: str
+    step: int
+    steps: int
+    terms: list[dict[str, float]]
+
+
+Callback = Callable[[LogEvent], None]
+
+
+@dataclass
+class Stage(Generic[S]):
+    """A named training phase: ``steps`` calls of ``update(state, batch, step)``.
+
+    ``data`` is the sample set minibatches of ``batch_size`` rows are drawn from (``None``:
+    ``update`` gets ``None`` and uses the state as it is, e.g. full-batch descent).
+    ``update`` returns its loss terms as ``(R,)`` tensors (detached or not; they are read
+    only at log points). ``limits`` maps a term name to the largest ``|value|`` it may
+    reach before training stops with a divergence error (for terms that can run away while
+    staying finite, such as a critic's Q-values).
+    """
+
+    name: str
+    steps: int
+    update: Callable[[S, Batch | None, int], Mapping[str, Tensor]]
+    data: RunData | None = None
+    batch_size: int = 0
+    limits: Mapping[str, float] = field(default_factory=dict)
+
+
+def run_stage(
+    algo: str,
+    stage: Stage[S],
+    state: S,
+    runs: Runs,
+    *,
+    log_every: int,
+    progress: bool = False,
+    callbacks: Sequence[Callback] = (),
+) -> None:
+    """Train one stage (see the module docstring)."""
+    from ckil.progress import progress_bar
+
+    n = stage.steps
+    desc = f"{algo} {stage.name}" + (f" ({len(runs)} runs)" if len(runs) > 1 else "")
+    bar = progress_bar(total=n, desc=desc, disable=not progress, unit="upd")
+    try:
+        for t in range(n):
+            batch = (
+                stage.data.sample(runs.rngs, stage.batch_size) if stage.data is not None else None
+            )
+            terms = stage.update(state, batch, t)
+            if t % log_every == 0 or t == n - 1:
+                rows = _read_terms(algo, stage, t, terms, runs)
+                for log, row in zip(runs.logs, rows, strict=True):
+                    log.append(t, row)
+                event = LogEvent(stage.name, t, n, rows)
+                for cb in callbacks:
+                    cb(event)
+                bar.set_postfix(
+                    {k: f"{v:.4g}" for k, v in list(rows[0].items())[:3]}, refresh=False
+                )
+            bar.update(1)
+    finally:
+        bar.close()
+
+
+def _read_terms(
+    algo: str, stage: Stage[Any], t: int, terms: Mapping[str, Tensor], runs: Runs
+) -> list[dict[str, float]]:
+    """One host read of every term of every run; the divergence checks."""
+    names = list(terms)
+    r = len(runs)
+    values = torch.stack([terms[k].detach().reshape(r).double() for k in names], dim=1).numpy()
+    where = (lambda i: f" (run {i}, seed {runs.seeds[i]})") if r > 1 else (lambda i: "")
+    for i in range(r):
+        for j, k in enumerate(names):
+            v = float(values[i, j])
+            if not math.isfinite(v):
+                raise DivergenceError(
+                    f"{algo}: training diverged at update {t}{where(i)}: term '{k}' became {v}"
+                )
+            limit = stage.limits.get(k)
+            if limit is not None and abs(v) > limit:
+                raise DivergenceError(
+                    f"{algo}: training diverged at update {t}{where(i)}: term '{k}' reached "
+                    f"{v:.4g} (limit {limit:g}); lower the learning rate or check the data"
+                )
+    return [{k: float(values[i, j]) for j, k in enumerate(names)} for i in range(r)]
+
+
+def run_stages(
+    algo: str,
+    stages: Iterator[Stage[S]],
+    state: S,
+    runs: Runs,
+    *,
+    log_every: int,
+    progress: bool = False,
+    callbacks: Sequence[Callback] = (),
+) -> None:
+    """Run a learner's stages in order (the learner's generator may compute between them)."""
+    for stage in stages:
+        run_stage(
+            algo, stage, state, runs, log_every=log_every, progress=progress, callbacks=callbacks
+        )
