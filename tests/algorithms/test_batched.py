@@ -11,7 +11,18 @@ from ckil.data import Dataset, to_transitions
 # Small budgets that still move every parameter; per-algorithm options merged over them.
 SMALL: dict[str, dict[str, object]] = {
     "bc": {"steps": 40, "batch_size": 16},
+    "rcal": {"steps": 40, "batch_size": 16},
+    "iq_learn": {"steps": 40, "batch_size": 16, "lr": 1e-3},
+    "avril": {"steps": 40, "batch_size": 16, "lr": 1e-3},
+    "edm": {"steps": 20, "batch_size": 16, "buffer_size": 100, "sgld_steps": 3},
+    # ValueDICE's ν gradients start near zero (orthogonal init, zero biases), where Adam's
+    # g / (sqrt(v) + eps) turns float-rounding differences into visible ones within ~20
+    # updates; 5 updates test the batching itself.
+    "valuedice": {"steps": 5, "batch_size": 16, "actor_lr": 1e-3},
+    "ckil": {"steps": 40, "batch_size": 16, "h1": 0.05},
+    "ckil_minibatch": {"steps": 20, "batch_size": 16, "h1": 0.05, "mode": "minibatch"},
 }
+NOT_BATCHED = {"dsfn", "ckil_tabular", "bc_tabular"}  # see their docstrings
 
 
 def _datasets(demos: Dataset) -> list:
@@ -19,27 +30,45 @@ def _datasets(demos: Dataset) -> list:
     return [to_transitions(demos, stride=2, offset="random", seed=s) for s in range(3)]
 
 
-@pytest.mark.parametrize("name", sorted(SMALL))
-def test_batched_equals_alone(name, cartpole_demos):
+@pytest.mark.parametrize("key", sorted(SMALL))
+def test_batched_equals_alone(key, cartpole_demos):
+    name = key.split("_minibatch")[0]
     data = _datasets(cartpole_demos)
     sizes = {len(d) for d in data}
-    learner = make_learner(name, **SMALL[name])
+    learner = make_learner(name, **SMALL[key])
     assert get_learner_class(name).batchable
     seeds = [5, 6, 7]
     together = learner.fit_many(data, seeds)
     probe = np.concatenate([d.states for d in data])
     for d, seed, res in zip(data, seeds, together):
-        alone = make_learner(name, **{**SMALL[name], "seed": seed}).fit(d)
+        alone = make_learner(name, **{**SMALL[key], "seed": seed}).fit(d)
+        # the networks' outputs (logits or Q-values: IQ-Learn's softmax(Q / 0.001) would
+        # magnify float rounding a thousandfold)
         np.testing.assert_allclose(
-            res.policy.action_probabilities(probe),
-            alone.policy.action_probabilities(probe),
-            rtol=1e-4,
-            atol=1e-5,
+            res.policy.scores(probe), alone.policy.scores(probe), rtol=1e-4, atol=1e-5
         )
         assert res.policy.config == alone.policy.config
         assert res.log.info.get("batched_runs") == 3 or len(sizes) > 1
         np.testing.assert_allclose(
             res.log.column("loss"), alone.log.column("loss"), rtol=1e-4, atol=1e-6
+        )
+
+
+def test_every_algorithm_is_batched_or_says_why():
+    from ckil.algorithms import available_algorithms
+
+    for name in available_algorithms():
+        assert get_learner_class(name).batchable == (name not in NOT_BATCHED), name
+
+
+def test_unbatched_fit_many_is_sequential_fits(cartpole_demos):
+    small = {"rounds": 1, "pretrain_steps": 10, "sf_steps": 10, "dqn_steps": 10}
+    many = make_learner("dsfn", **small).fit_many([cartpole_demos] * 2, [0, 1])
+    for seed, res in zip([0, 1], many):
+        alone = make_learner("dsfn", **small, seed=seed).fit(cartpole_demos)
+        s, _ = cartpole_demos.all_states_actions()
+        np.testing.assert_array_equal(
+            res.policy.action_probabilities(s), alone.policy.action_probabilities(s)
         )
 
 

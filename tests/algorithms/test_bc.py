@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from ckil.algorithms import make_learner
-from ckil.algorithms.base import batch_indices, obs_stats, train_loop
-from ckil.errors import ConfigError, DivergenceError
+from ckil.algorithms.base import obs_stats
+from ckil.errors import ConfigError
 
 
 def test_defaults_are_the_papers():
@@ -54,19 +54,7 @@ def test_bc_bad_values():
         make_learner("bc", normalize_obs="yes")
 
 
-def test_train_loop_names_the_diverging_term():
-    def step(t):
-        return {"loss": 1.0, "penalty": float("nan") if t == 3 else 0.0}
-
-    with pytest.raises(DivergenceError, match="diverged at update 3: term 'penalty' became nan"):
-        train_loop("demo", 10, step)
-    log = train_loop("demo", 7, lambda t: {"loss": float(t)}, log_every=3)
-    assert log.column("step").tolist() == [0, 3, 6] and log.last()["loss"] == 6.0
-
-
 def test_helpers():
     mean, std = obs_stats(np.array([[1.0, 5.0], [3.0, 5.0]]))
     np.testing.assert_array_equal(mean, [2.0, 5.0])
     np.testing.assert_array_equal(std, [1.0, 1.0])  # the constant column gets std 1
-    idx = batch_indices(np.random.default_rng(0), 10, 64)
-    assert idx.shape == (10,) and ((0 <= idx) & (idx < 10)).all()

@@ -8,6 +8,7 @@ import pytest
 from ckil.algorithms import make_learner
 from ckil.algorithms.ckil import _TorchStats, balance_loss
 from ckil.data import Dataset, Episode, to_transitions
+from ckil.density.bandwidth import paper_h1
 from ckil.errors import CkilError, ConfigError, DataError
 from ckil.experts import collect
 
@@ -29,7 +30,7 @@ def test_refuses_non_positive_bandwidth(h1):
         make_learner("ckil", h1=h1)
 
 
-def test_paper_bandwidth_needs_a_paper_environment():
+def test_paper_bandwidth_needs_its_table_value():
     ds = collect("MountainCar-v0", "heuristic", 1, seed=0)
     with pytest.raises(ConfigError, match="paper"):
         make_learner("ckil", bandwidth="paper", steps=5).fit(ds)
@@ -71,7 +72,10 @@ def _separated_episode(seed=0):
 
 
 def test_paper_bandwidth_is_table_1(cartpole):
-    fit = make_learner("ckil", preset="paper", mode="exact", steps=1).fit(cartpole)
+    with pytest.raises(ConfigError, match="bandwidth 'paper' is the paper's Table 1 value"):
+        make_learner("ckil", preset="paper", steps=1).fit(cartpole)
+    h1 = paper_h1("CartPole-v1", 1)  # the profiles pass it (override table paper_table1_h1)
+    fit = make_learner("ckil", preset="paper", mode="exact", steps=1, h1=h1).fit(cartpole)
     assert fit.log.info["bandwidth"]["h1"] == 0.01  # Table 1, CartPole, tau = 1
     assert fit.log.info["h3"] == pytest.approx(0.01 ** (5 / 4))  # h1^((m+1)/m), m = 4
 

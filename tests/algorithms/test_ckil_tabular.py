@@ -33,7 +33,7 @@ def test_counting_estimator_matches_hand_counts():
 
 def test_policy_reaches_balance_optimum_without_entropy():
     pool = collect("MountainCar-v0", "heuristic", 3, seed=0, epsilon=0.05)
-    fit = make_learner("ckil_tabular", lam=0.0, steps=3000).fit(pool)
+    fit = make_learner("ckil_tabular", grid="mountaincar", lam=0.0, steps=3000).fit(pool)
     from ckil.data import to_transitions
     from ckil.envs import mountaincar_grid
 
@@ -88,7 +88,9 @@ def test_kl_to_expert_falls_with_more_trajectories():
     expert = EpsilonPerturbed(get_expert("heuristic", "MountainCar-v0"), 0.05)
     kl = {
         tau: empirical_kl(
-            expert, make_learner("ckil_tabular").fit(pool.subset(range(tau))).policy, states
+            expert,
+            make_learner("ckil_tabular", grid="mountaincar").fit(pool.subset(range(tau))).policy,
+            states,
         )
         for tau in (1, 15)
     }

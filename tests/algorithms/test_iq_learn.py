@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ckil.algorithms import make_learner
+from ckil.algorithms import get_learner_class, make_learner
 from ckil.algorithms.iq_learn import iq_learn_loss
 from ckil.cli import main
 from ckil.data import save_dataset
@@ -79,10 +79,10 @@ def test_critic_limit_is_checked_while_finite(cartpole):
         make_learner("iq_learn", steps=200, lr=1e-2, max_abs_q=1e-6).fit(cartpole)
 
 
-def test_presets():
-    assert make_learner("iq_learn", preset="acrobot").config.alpha == 0.01
-    p = make_learner("iq_learn", preset="paper_acrobot").config
-    assert (p.alpha, p.steps, p.normalize_obs) == (0.01, 200_000, False)
+def test_presets_name_no_environment():
+    # Per-environment settings (temperature, update counts) live in the benchmark profiles.
+    assert set(get_learner_class("iq_learn").presets) == {"paper"}
+    assert make_learner("iq_learn", preset="paper").config.normalize_obs is False
 
 
 def test_cli_train(cartpole, tmp_path, capsys):

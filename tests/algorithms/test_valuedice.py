@@ -30,7 +30,7 @@ def test_valuedice_objective_matches_slow_formula():
 def test_orthogonal_regularization_matches_slow_formula():
     torch.manual_seed(0)
     layers = [nn.Linear(3, 4), nn.Linear(4, 2)]
-    got = orthogonal_regularization(layers, 1e-4).item()
+    got = orthogonal_regularization([layer.weight for layer in layers], 1e-4).item()
     slow = 0.0
     for layer in layers:
         w = layer.weight.detach().numpy()

@@ -37,12 +37,16 @@ Choices and deviations
 
 from __future__ import annotations
 
+import math
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-import numpy as np
+import torch
+from torch import Tensor
 
-from ckil.algorithms.base import Learner, TrainingLog, batch_indices, obs_stats, option, train_loop
+from ckil.algorithms.base import Learner, MLPConfig, TrainConfig, option
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP
 from ckil.data.transitions import Transitions
 from ckil.errors import ConfigError, DataError
 from ckil.policies import MLPPolicy, build_mlp
@@ -51,10 +55,9 @@ __all__ = ["AVRIL", "AVRILConfig", "avril_loss"]
 
 
 @dataclass(frozen=True)
-class AVRILConfig:
+class AVRILConfig(TrainConfig, MLPConfig):
     hidden: tuple[int, ...] = option((64, 64), "hidden layer sizes of the Q-network")
     encoder_hidden: tuple[int, ...] = option((64, 64), "hidden layer sizes of the reward encoder")
-    activation: str = option("elu", "hidden activation", choices=("elu", "relu", "tanh"))
     lr: float = option(1e-4, "Adam learning rate (both networks)", low=0, low_open=True)
     batch_size: int = option(64, "minibatch size (capped at the number of quadruples)", low=1)
     steps: int = option(5_000, "number of gradient updates", low=1)
@@ -62,9 +65,6 @@ class AVRILConfig:
     state_only: bool = option(True, "state-only reward (else one reward per action)")
     log_sigma_min: float = option(-5.0, "lower clamp of the encoder's log sigma")
     log_sigma_max: float = option(5.0, "upper clamp of the encoder's log sigma")
-    normalize_obs: bool = option(True, "standardise observations with the data's mean and std")
-    log_every: int = option(100, "log the loss every this many updates", low=1)
-    seed: int = option(0, "seed for initialisation and minibatch sampling", low=0)
 
     def check(self) -> None:
         if not self.log_sigma_min < self.log_sigma_max:
@@ -75,79 +75,107 @@ class AVRILConfig:
 
 
 def avril_loss(
-    q: Any, q_next: Any, a: Any, a_next: Any, mu: Any, log_sigma: Any, gamma: float
-) -> dict[str, Any]:
-    """The negated ELBO and its three terms.
+    q: Tensor,
+    q_next: Tensor,
+    a: Tensor,
+    a_next: Tensor,
+    mu: Tensor,
+    log_sigma: Tensor,
+    gamma: float,
+) -> dict[str, Tensor]:
+    """The negated ELBO and its three terms, one value per run.
 
-    ``q``, ``q_next``: (B, K) Q-values at s and s'; ``a``, ``a_next``: (B,) actions;
-    ``mu``, ``log_sigma``: (B,) reward parameters at (s, a) (already clamped).
+    ``q``, ``q_next``: ``(R, B, K)`` Q-values at s and s'; ``a``, ``a_next``: ``(R, B)``
+    actions; ``mu``, ``log_sigma``: ``(R, B)`` reward parameters at (s, a) (already
+    clamped). Returns ``(R,)`` tensors (a leading run axis may be left out everywhere).
     """
-    import math
-
-    import torch
-
-    q_a = q.gather(1, a[:, None]).squeeze(1)
-    q_next_a = q_next.gather(1, a_next[:, None]).squeeze(1)
+    q_a = q.gather(-1, a[..., None]).squeeze(-1)
+    q_next_a = q_next.gather(-1, a_next[..., None]).squeeze(-1)
     td = q_a - gamma * q_next_a
     var = torch.exp(2.0 * log_sigma)
-    td_nll = (0.5 * math.log(2 * math.pi) + log_sigma + 0.5 * (td - mu) ** 2 / var).mean()
-    kl = (0.5 * (-2.0 * log_sigma - 1.0 + var + mu**2)).mean()
-    nll = -torch.log_softmax(q, dim=1).gather(1, a[:, None]).mean()
+    td_nll = (0.5 * math.log(2 * math.pi) + log_sigma + 0.5 * (td - mu) ** 2 / var).mean(dim=-1)
+    kl = (0.5 * (-2.0 * log_sigma - 1.0 + var + mu**2)).mean(dim=-1)
+    nll = -torch.log_softmax(q, dim=-1).gather(-1, a[..., None]).squeeze(-1).mean(dim=-1)
     return {"loss": nll + kl + td_nll, "nll": nll, "kl": kl, "td_nll": td_nll}
 
 
-class AVRIL(Learner):
+@dataclass
+class AVRILState:
+    q: StackedMLP
+    encoder: StackedMLP
+    opt: torch.optim.Optimizer
+    data: RunData
+    mlp: MLPRuns
+    cfg: AVRILConfig
+    n_actions: int
+
+
+def _quadruples(data: Transitions) -> Transitions:
+    quads = data.quadruples()
+    if len(quads) == 0:
+        raise DataError(
+            "avril: needs (s, a, s', a') quadruples, but no transition has a known next "
+            "action (every episode has a single step, or the subsampling kept only last steps)"
+        )
+    return quads
+
+
+class AVRIL(Learner[AVRILConfig, AVRILState]):
     name = "avril"
     Config = AVRILConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": {"normalize_obs": False}}
+    batchable = True
 
-    def _fit(
-        self, data: Transitions, rng: np.random.Generator, progress: bool
-    ) -> tuple[Any, TrainingLog]:
-        import torch
+    def group_key(self, data: Transitions, cfg: AVRILConfig) -> Hashable:
+        return min(cfg.batch_size, len(data.quadruples()))
 
-        c: AVRILConfig = self.config
-        quads = data.quadruples()
-        if len(quads) == 0:
-            raise DataError(
-                "avril: needs (s, a, s', a') quadruples, but no transition has a known next "
-                "action (every episode has a single step, or the subsampling kept only last steps)"
+    def init_state(self, data: Sequence[Transitions], cfg: AVRILConfig, runs: Runs) -> AVRILState:
+        quads = [_quadruples(d) for d in data]
+        k = quads[0].n_actions
+        out = 2 if cfg.state_only else 2 * k
+        d = quads[0].obs_dim
+        nets = runs.build(
+            lambda: (
+                build_mlp(d, k, cfg.hidden, cfg.activation),
+                build_mlp(d, out, cfg.encoder_hidden, cfg.activation),
             )
-        k = data.n_actions
-        mean, std = obs_stats(quads.states) if c.normalize_obs else (None, None)
-        policy = MLPPolicy(quads.obs_dim, k, c.hidden, c.activation, mean, std)
-        encoder = build_mlp(
-            quads.obs_dim, 2 if c.state_only else 2 * k, c.encoder_hidden, c.activation
         )
-        opt = torch.optim.Adam([*policy.net.parameters(), *encoder.parameters()], lr=c.lr)
-        s = torch.as_tensor(quads.states, dtype=torch.float32)
-        s2 = torch.as_tensor(quads.next_states, dtype=torch.float32)
-        a = torch.as_tensor(quads.actions, dtype=torch.long)
-        a2 = torch.as_tensor(quads.next_actions, dtype=torch.long)
+        q = StackedMLP.from_modules([n[0] for n in nets], cfg.activation)
+        encoder = StackedMLP.from_modules([n[1] for n in nets], cfg.activation)
+        mlp = MLPRuns.from_net(q, quads, standardize=cfg.normalize_obs)
+        opt = torch.optim.Adam([*q.parameters(), *encoder.parameters()], lr=cfg.lr)
+        rows = RunData.stack(
+            [
+                {
+                    "s": mlp.normalized(r, qd.states),
+                    "s2": mlp.normalized(r, qd.next_states),
+                    "a": torch.as_tensor(qd.actions, dtype=torch.long),
+                    "a2": torch.as_tensor(qd.next_actions, dtype=torch.long),
+                }
+                for r, qd in enumerate(quads)
+            ]
+        )
+        runs.info("quadruples", [len(qd) for qd in quads])
+        return AVRILState(q, encoder, opt, rows, mlp, cfg, k)
 
-        def step(t: int) -> dict[str, float]:
-            idx = torch.as_tensor(batch_indices(rng, len(quads), c.batch_size))
-            r = encoder(policy.normalize(s[idx]))
-            if c.state_only:
-                mu, log_sigma = r[:, 0], r[:, 1]
-            else:
-                mu = r[:, :k].gather(1, a[idx, None]).squeeze(1)
-                log_sigma = r[:, k:].gather(1, a[idx, None]).squeeze(1)
-            log_sigma = log_sigma.clamp(c.log_sigma_min, c.log_sigma_max)
-            terms = avril_loss(
-                policy.logits_t(s[idx]),
-                policy.logits_t(s2[idx]),
-                a[idx],
-                a2[idx],
-                mu,
-                log_sigma,
-                c.gamma,
-            )
-            opt.zero_grad()
-            terms["loss"].backward()
-            opt.step()
-            return {key: float(v.item()) for key, v in terms.items()}
+    def update(self, state: AVRILState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        assert batch is not None
+        c, k = state.cfg, state.n_actions
+        a = batch["a"]
+        r = state.encoder(batch["s"])
+        if c.state_only:
+            mu, log_sigma = r[..., 0], r[..., 1]
+        else:
+            mu = r[..., :k].gather(-1, a[..., None]).squeeze(-1)
+            log_sigma = r[..., k:].gather(-1, a[..., None]).squeeze(-1)
+        log_sigma = log_sigma.clamp(c.log_sigma_min, c.log_sigma_max)
+        terms = avril_loss(
+            state.q(batch["s"]), state.q(batch["s2"]), a, batch["a2"], mu, log_sigma, c.gamma
+        )
+        state.opt.zero_grad()
+        terms["loss"].sum().backward()
+        state.opt.step()
+        return terms
 
-        log = train_loop(self.name, c.steps, step, log_every=c.log_every, progress=progress)
-        log.info["quadruples"] = len(quads)
-        return policy, log
+    def policies(self, state: AVRILState, cfg: AVRILConfig) -> list[MLPPolicy]:
+        return state.mlp.policies()

@@ -32,7 +32,7 @@ import dataclasses
 import importlib
 import math
 import time
-from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Hashable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Generic, TypeVar
 
@@ -40,7 +40,7 @@ import numpy as np
 
 from ckil.data.episodes import Dataset
 from ckil.data.transitions import Transitions, to_transitions
-from ckil.errors import CkilError, ConfigError, DataError, DivergenceError
+from ckil.errors import CkilError, ConfigError, DataError
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -62,14 +62,12 @@ __all__ = [
     "as_transitions",
     "available_algorithms",
     "build_config",
-    "check_bounded",
     "config_from_dict",
     "config_to_dict",
     "get_learner_class",
     "make_learner",
     "normalize_options",
     "option",
-    "train_loop",
     "validate_config",
 ]
 
@@ -266,61 +264,6 @@ class FitResult:
     wall_time_s: float
 
 
-def check_finite(algo: str, step: int, terms: Mapping[str, float]) -> None:
-    """Raise :class:`DivergenceError` naming the first non-finite term."""
-    for k, v in terms.items():
-        if not math.isfinite(float(v)):
-            raise DivergenceError(
-                f"{algo}: training diverged at update {step}: term '{k}' became {float(v)}"
-            )
-
-
-def check_bounded(algo: str, step: int, term: str, value: float, limit: float) -> None:
-    """Raise :class:`DivergenceError` when ``|value|`` exceeds ``limit``.
-
-    For terms that can run away while staying finite (a critic's Q-values, an energy), so
-    that a diverging run stops with the term's name instead of ending as a useless policy.
-    """
-    if not math.isfinite(float(value)) or abs(float(value)) > limit:
-        raise DivergenceError(
-            f"{algo}: training diverged at update {step}: term '{term}' reached "
-            f"{float(value):.4g} (limit {limit:g}); lower the learning rate or check the data"
-        )
-
-
-def train_loop(
-    algo: str,
-    n_steps: int,
-    step_fn: Callable[[int], Mapping[str, float]],
-    *,
-    log_every: int = 100,
-    progress: bool = False,
-    log: TrainingLog | None = None,
-    desc: str | None = None,
-) -> TrainingLog:
-    """Run ``step_fn(t)`` for ``t < n_steps``; check every returned term is finite; log every
-    ``log_every`` steps and the last one; show a progress bar with the latest terms."""
-    from ckil.progress import progress_bar
-
-    log = log if log is not None else TrainingLog()
-    bar = progress_bar(
-        total=n_steps, desc=desc or f"train {algo}", disable=not progress, unit="upd"
-    )
-    try:
-        for t in range(n_steps):
-            terms = step_fn(t)
-            check_finite(algo, t, terms)
-            if t % log_every == 0 or t == n_steps - 1:
-                log.append(t, terms)
-                bar.set_postfix(
-                    {k: f"{float(v):.4g}" for k, v in list(terms.items())[:3]}, refresh=False
-                )
-            bar.update(1)
-    finally:
-        bar.close()
-    return log
-
-
 @contextlib.contextmanager
 def torch_seed(seed: int) -> Iterator[None]:
     """Seed torch inside the block only; the global RNG state is restored on exit."""
@@ -347,20 +290,6 @@ def obs_stats(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     mean = states.mean(axis=0)
     std = states.std(axis=0)
     return mean, np.where(std > 1e-8, std, 1.0)
-
-
-def mlp_policy_for(data: Transitions, cfg: Any, **kwargs: Any) -> Any:
-    """The MLP policy a config describes (``hidden``, ``activation``, ``normalize_obs``) for
-    ``data``'s spaces, standardising inputs with the data's states when asked."""
-    from ckil.policies import MLPPolicy
-
-    mean, std = obs_stats(data.states) if cfg.normalize_obs else (None, None)
-    return MLPPolicy(data.obs_dim, data.n_actions, cfg.hidden, cfg.activation, mean, std, **kwargs)
-
-
-def batch_indices(rng: np.random.Generator, n: int, batch_size: int) -> np.ndarray:
-    """``min(batch_size, n)`` indices drawn uniformly with replacement."""
-    return rng.integers(0, n, size=min(int(batch_size), n))
 
 
 # --------------------------------------------------------------------------- learners
@@ -436,18 +365,7 @@ class Learner(Generic[C, S]):
         """Validate the config and data, train, and return a :class:`FitResult`."""
         cfg = validate_config(self.config, self.name)
         trans = self._checked(data)
-        legacy = getattr(self, "_fit", None)
-        if legacy is not None:  # learners not yet on the update contract
-            rng = np.random.default_rng(cfg.seed)
-            t0 = time.perf_counter()
-            with torch_seed(cfg.seed):
-                policy, log = legacy(trans, rng, progress)
-            wall = time.perf_counter() - t0
-            policy.algo = self.name
-            policy.config = config_to_dict(cfg)
-            result = FitResult(policy, log, wall)
-        else:
-            result = self._train([trans], [cfg.seed], cfg, progress, callbacks)[0]
+        result = self._train([trans], [cfg.seed], cfg, progress, callbacks)[0]
         self.policy_, self.log_ = result.policy, result.log
         return result
 
@@ -474,7 +392,7 @@ class Learner(Generic[C, S]):
         for s in seeds:
             build_config(self.Config, cfg, {"seed": s}, self.name)
         out: list[FitResult | None] = [None] * len(data)
-        if not self.batchable or getattr(self, "_fit", None) is not None:
+        if not self.batchable:
             for r, (d, s) in enumerate(zip(data, seeds, strict=True)):
                 one = build_config(self.Config, cfg, {"seed": s}, self.name)
                 out[r] = type(self)(one).fit(d, progress=progress, callbacks=callbacks)

@@ -42,7 +42,8 @@ Open choices of the paper (ckil-notes section 2), each a config option:
     nearest neighbours per point (default 128, which bounds time and memory on large, dense
     data; ``log.info["truncation"]`` reports whether and how much the cap cut).
 ``bandwidth``
-    ``paper`` (Table 1, by environment and tau; needs data from a paper environment),
+    ``paper`` (Table 1, by environment and tau: the value comes in as ``h1``, passed by the
+    benchmark profile, since an algorithm knows no environment ids),
     ``scott`` / ``silverman`` (rules of thumb for the states the estimator sees),
     ``cv`` (held-out log-likelihood of T-hat over a grid), or ``auto`` (``cv`` in exact mode
     with at least 50 tuples, else ``scott``). ``h1``/``h2``/``h3`` override any rule and are
@@ -89,14 +90,18 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections.abc import Hashable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+import torch
+from torch import Tensor
 
-from ckil.algorithms.base import Learner, TrainingLog, batch_indices, obs_stats, option, train_loop
+from ckil.algorithms.base import Learner, RunConfig, TrainingLog, obs_stats, option
+from ckil.algorithms.engine import Batch, MLPRuns, Runs, StackedMLP, Stage
 from ckil.data.transitions import Transitions
-from ckil.density.bandwidth import paper_h1, rule_of_thumb, select_bandwidth_cv
+from ckil.density.bandwidth import rule_of_thumb, select_bandwidth_cv
 from ckil.density.ckde import BalanceStatistics, ConditionalKDE
 from ckil.errors import CkilError, ConfigError, DataError
 from ckil.policies import MLPPolicy
@@ -107,7 +112,7 @@ BANDWIDTH_RULES = ("auto", "paper", "scott", "silverman", "cv")
 
 
 @dataclass(frozen=True)
-class CKILConfig:
+class CKILConfig(RunConfig):
     mode: str = option(
         "exact",
         "exact (kernel sums over the whole dataset) or minibatch (Algorithm 1 as printed)",
@@ -176,8 +181,6 @@ class CKILConfig:
         low=0,
     )
     device: str = option("cpu", "torch device of the dense backend (cpu, cuda, auto)")
-    log_every: int = option(100, "log the loss every this many updates", low=1)
-    seed: int = option(0, "seed for initialisation and minibatch sampling", low=0)
 
     def check(self) -> None:
         for name in ("h1", "h2", "h3"):
@@ -240,14 +243,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def balance_loss(
-    probs: Any, stats: Any, weighting: str, lam: float, n_cond: int
-) -> tuple[Any, Any]:
+    probs: Tensor, stats: Any, weighting: str, lam: float, n_cond: int
+) -> tuple[Tensor, Tensor]:
     """(balance term, entropy term) of the objective for policy probabilities ``probs``
     (``(n_states, c)`` torch tensor over ``stats.unique_states``) and torch statistics.
 
     ``stats`` needs ``state_index``, ``actions``, ``A``, ``B``, ``C`` as tensors."""
-    import torch
-
     pi = probs[stats.state_index, stats.actions]
     quad = stats.B * pi * pi - 2.0 * stats.A * pi + stats.C
     plogp = (probs * torch.log(probs.clamp_min(1e-30))).sum(1)
@@ -262,19 +263,17 @@ def balance_loss(
 
 @dataclass
 class _TorchStats:
-    state_index: Any
-    actions: Any
-    A: Any
-    B: Any
-    C: Any
+    state_index: Tensor
+    actions: Tensor
+    A: Tensor
+    B: Tensor
+    C: Tensor
 
 
 def _to_torch(
     st: BalanceStatistics, rows: np.ndarray | None = None
 ) -> tuple[_TorchStats, np.ndarray]:
     """Torch statistics (optionally for a subset of balance points) and their unique states."""
-    import torch
-
     sel = np.arange(st.A.shape[0]) if rows is None else rows
     used, inv = np.unique(st.state_index[sel], return_inverse=True)
     ts = _TorchStats(
@@ -287,16 +286,40 @@ def _to_torch(
     return ts, st.unique_states[used]
 
 
-class CKIL(Learner):
+@dataclass
+class _Run:
+    """One run's fixed statistics (exact mode) or data and bandwidths (minibatch mode)."""
+
+    z: Transitions
+    bw: dict[str, Any]
+    stats: BalanceStatistics | None = None
+    full: tuple[_TorchStats, np.ndarray] | None = None
+    first: bool = True
+
+
+@dataclass
+class CKILState:
+    net: StackedMLP
+    opt: torch.optim.Optimizer
+    mlp: MLPRuns
+    runs: Runs
+    per_run: list[_Run]
+    cfg: CKILConfig
+
+
+class CKIL(Learner[CKILConfig, CKILState]):
     name = "ckil"
     Config = CKILConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = PRESETS
+    batchable = True
 
     # ---------------------------------------------------------- standardise
-    def standardized(self, q: Transitions) -> tuple[Transitions, np.ndarray, np.ndarray]:
+    def standardized(
+        self, q: Transitions, cfg: CKILConfig | None = None
+    ) -> tuple[Transitions, np.ndarray, np.ndarray]:
         """The tuples in kernel coordinates (z-scored states when ``standardize``), with the
         mean and std used."""
-        if self.config.standardize:
+        if (cfg or self.config).standardize:
             both = np.concatenate([q.states, q.next_states])
             mean, std = obs_stats(both)
             flat = np.flatnonzero(both.std(axis=0) <= 1e-8)
@@ -313,19 +336,23 @@ class CKIL(Learner):
         return z, mean, std
 
     # -------------------------------------------------------------- bandwidth
-    def _bandwidths(self, z: Transitions, n_est: int, scale: float) -> dict[str, Any]:
+    def _bandwidths(
+        self, z: Transitions, n_est: int, scale: float, cfg: CKILConfig | None = None
+    ) -> dict[str, Any]:
         """h1, h2, h3 (variances) and how h1 was chosen."""
-        c: CKILConfig = self.config
+        c: CKILConfig = cfg or self.config
         m = z.obs_dim
         rule = c.bandwidth
         if rule == "auto":
             rule = "cv" if n_est >= 50 and c.mode == "exact" else "scott"
         if c.h1 is not None:
-            h1, source = float(c.h1), "h1 option"
+            h1 = float(c.h1)
+            source = "paper Table 1 (h1 option)" if rule == "paper" else "h1 option"
         elif rule == "paper":
-            h1, source = (
-                paper_h1(z.env_id, z.n_episodes),
-                f"paper Table 1 ({z.env_id}, tau={z.n_episodes})",
+            raise ConfigError(
+                "ckil: bandwidth 'paper' is the paper's Table 1 value for the data's environment "
+                "and tau, passed as h1 (the benchmark profiles pass it with the override table "
+                "'paper_table1_h1'; outside one, set h1 = ckil.density.bandwidth.paper_h1(env_id, tau))"
             )
         elif rule in ("scott", "silverman"):
             h1, source = rule_of_thumb(n_est, m, rule), f"{rule} rule (n={n_est}, m={m})"
@@ -350,8 +377,7 @@ class CKIL(Learner):
             h1 *= scale
         return {"h1": h1, "h2": h2, "h3": h3, "scale": scale, "source": source}
 
-    def _kde(self, bw: dict[str, Any]) -> ConditionalKDE:
-        c: CKILConfig = self.config
+    def _kde(self, bw: dict[str, Any], c: CKILConfig) -> ConditionalKDE:
         return ConditionalKDE(
             bw["h1"],
             bw["h2"],
@@ -366,101 +392,122 @@ class CKIL(Learner):
         )
 
     # ------------------------------------------------------------------- fit
-    def _fit(
-        self, data: Transitions, rng: np.random.Generator, progress: bool
-    ) -> tuple[Any, TrainingLog]:
-        import torch
+    def group_key(self, data: Transitions, cfg: CKILConfig) -> Hashable:
+        return cfg.mode  # runs differ in their balance points; each run's loss is its own
 
-        c: CKILConfig = self.config
-        q = data.quadruples()
-        if len(q) == 0:
-            raise DataError(
-                "ckil: the data holds no (s, a, s', a') tuple (every episode has length 1, or "
-                "subsampling kept only last steps); CKIL needs a next action for each tuple"
-            )
-        z, mean, std = self.standardized(q)
-        policy = MLPPolicy(
-            q.obs_dim,
-            q.n_actions,
-            c.hidden,
-            c.activation,
-            mean if c.standardize else None,
-            std if c.standardize else None,
-        )
-        opt = torch.optim.Adam(policy.net.parameters(), lr=c.lr)
-        log = TrainingLog()
-        n_est = len(z) if c.mode == "exact" else min(c.batch_size, len(z))
-        scale = c.bandwidth_scale
-        if c.bandwidth_scale == 0 and c.h1 is None:
-            scale, selection = select_bandwidth_scale(c, data)
-            log.info["scale_selection"] = selection
-        bw = self._bandwidths(z, n_est, scale)
-        log.info.update({"bandwidth": bw, "n_tuples": len(z), "mode": c.mode})
-        logger.info("ckil: %d tuples, h1=%.4g from %s", len(z), bw["h1"], bw["source"])
-
-        def probs_of(states_z: np.ndarray) -> Any:
-            x = torch.as_tensor(states_z, dtype=torch.float32)
-            return torch.softmax(policy.net(x), dim=1).double()
-
-        if c.mode == "exact":
-            kde = self._kde(bw).fit(z.states, z.actions, z.next_states, z.next_actions, z.n_actions)
-            stats = kde.balance_statistics(c.balance_points)
-            log.info.update(
-                {
-                    "backend": stats.backend,
-                    "nnz": stats.nnz,
-                    "h2": kde.h2_,
-                    "h3": kde.h3_,
-                    "truncation": kde.truncation_,
-                }
-            )
-            self._report_pi_star(stats, log)
-            full, full_states = _to_torch(stats)
-            n_points = stats.A.shape[0]
-
-            def step(t: int) -> dict[str, float]:
-                if c.batch_size and c.batch_size < n_points:
-                    ts, states = _to_torch(
-                        stats, np.sort(rng.choice(n_points, c.batch_size, replace=False))
-                    )
-                    scale = n_points / c.batch_size if c.loss_weighting == "sum" else 1.0
-                else:
-                    ts, states, scale = full, full_states, 1.0
-                bal, ent = balance_loss(probs_of(states), ts, c.loss_weighting, c.lam, stats.n_cond)
-                loss = scale * bal + ent
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                return {"loss": loss.item(), "balance": bal.item(), "entropy_term": ent.item()}
-        else:
-            first = True
-
-            def step(t: int) -> dict[str, float]:
-                nonlocal first
-                idx = batch_indices(rng, len(z), c.batch_size)
-                kde = self._kde(bw).fit(
-                    z.states[idx],
-                    z.actions[idx],
-                    z.next_states[idx],
-                    z.next_actions[idx],
-                    z.n_actions,
+    def init_state(self, data: Sequence[Transitions], cfg: CKILConfig, runs: Runs) -> CKILState:
+        per_run, stats_states = [], []
+        for r, d in enumerate(data):
+            q = d.quadruples()
+            if len(q) == 0:
+                raise DataError(
+                    "ckil: the data holds no (s, a, s', a') tuple (every episode has length 1, "
+                    "or subsampling kept only last steps); CKIL needs a next action for each tuple"
                 )
-                kde.backend = "dense"
-                st = kde.balance_statistics(c.balance_points)
-                if first:
-                    self._report_pi_star(st, log)
-                    log.info.update({"h2": kde.h2_, "h3": kde.h3_})
-                    first = False
-                ts, states = _to_torch(st)
-                bal, ent = balance_loss(probs_of(states), ts, c.loss_weighting, c.lam, st.n_cond)
-                loss = bal + ent
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                return {"loss": loss.item(), "balance": bal.item(), "entropy_term": ent.item()}
+            rc = dataclasses.replace(cfg, seed=runs.seeds[r])  # this run's seed
+            z, mean, std = self.standardized(q, rc)
+            stats_states.append((mean, std))
+            n_est = len(z) if cfg.mode == "exact" else min(cfg.batch_size, len(z))
+            log = runs.logs[r]
+            scale = cfg.bandwidth_scale
+            if cfg.bandwidth_scale == 0 and cfg.h1 is None:
+                scale, selection = select_bandwidth_scale(rc, d)
+                log.info["scale_selection"] = selection
+            bw = self._bandwidths(z, n_est, scale, rc)
+            log.info.update({"bandwidth": bw, "n_tuples": len(z), "mode": cfg.mode})
+            logger.info("ckil: %d tuples, h1=%.4g from %s", len(z), bw["h1"], bw["source"])
+            run = _Run(z, bw)
+            if cfg.mode == "exact":
+                kde = self._kde(bw, cfg).fit(
+                    z.states, z.actions, z.next_states, z.next_actions, z.n_actions
+                )
+                run.stats = kde.balance_statistics(cfg.balance_points)
+                log.info.update(
+                    {
+                        "backend": run.stats.backend,
+                        "nnz": run.stats.nnz,
+                        "h2": kde.h2_,
+                        "h3": kde.h3_,
+                        "truncation": kde.truncation_,
+                    }
+                )
+                self._report_pi_star(run.stats, log)
+                run.full = _to_torch(run.stats)
+            per_run.append(run)
+        q0 = data[0]
+        net = StackedMLP.build(runs, q0.obs_dim, q0.n_actions, cfg.hidden, cfg.activation)
+        mlp = MLPRuns(
+            net,
+            q0.obs_dim,
+            q0.n_actions,
+            tuple(cfg.hidden),
+            cfg.activation,
+            [torch.as_tensor(m, dtype=torch.float32) for m, _ in stats_states],
+            [torch.as_tensor(s, dtype=torch.float32) for _, s in stats_states],
+        )
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        return CKILState(net, opt, mlp, runs, per_run, cfg)
 
-        train_loop(self.name, c.steps, step, log_every=c.log_every, progress=progress, log=log)
-        return policy, log
+    def _selection(
+        self, run: _Run, rng: np.random.Generator, log: TrainingLog, c: CKILConfig
+    ) -> tuple[_TorchStats, np.ndarray, float, int]:
+        """This update's balance points of one run: statistics, their states, the scale of
+        the balance term and the number of conditioning points."""
+        if run.stats is not None and run.full is not None:
+            n_points = run.stats.A.shape[0]
+            if c.batch_size and c.batch_size < n_points:
+                ts, states = _to_torch(
+                    run.stats, np.sort(rng.choice(n_points, c.batch_size, replace=False))
+                )
+                scale = n_points / c.batch_size if c.loss_weighting == "sum" else 1.0
+                return ts, states, scale, run.stats.n_cond
+            return run.full[0], run.full[1], 1.0, run.stats.n_cond
+        z = run.z
+        idx = rng.integers(0, len(z), size=min(int(c.batch_size), len(z)))
+        kde = self._kde(run.bw, c).fit(
+            z.states[idx], z.actions[idx], z.next_states[idx], z.next_actions[idx], z.n_actions
+        )
+        kde.backend = "dense"
+        st = kde.balance_statistics(c.balance_points)
+        if run.first:
+            self._report_pi_star(st, log)
+            log.info.update({"h2": kde.h2_, "h3": kde.h3_})
+            run.first = False
+        ts, states = _to_torch(st)
+        return ts, states, 1.0, st.n_cond
+
+    def update(self, state: CKILState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        """One gradient step of every run on its balance points (the engine passes no batch:
+        each run draws its own points, in exact mode from its precomputed statistics)."""
+        c, runs = state.cfg, state.runs
+        sel = [
+            self._selection(run, rng, log, c)
+            for run, rng, log in zip(state.per_run, runs.rngs, runs.logs, strict=True)
+        ]
+        u_max = max(s[1].shape[0] for s in sel)
+        x = torch.zeros((len(sel), u_max, state.mlp.obs_dim), dtype=torch.float32)
+        for r, s in enumerate(sel):
+            x[r, : s[1].shape[0]] = torch.as_tensor(s[1], dtype=torch.float32)
+        probs = torch.softmax(state.net(x), dim=-1).double()
+        bals, ents, losses = [], [], []
+        for r, (ts, states, scale, n_cond) in enumerate(sel):
+            bal, ent = balance_loss(
+                probs[r, : states.shape[0]], ts, c.loss_weighting, c.lam, n_cond
+            )
+            bals.append(bal)
+            ents.append(ent)
+            losses.append(scale * bal + ent)
+        loss = torch.stack(losses)
+        state.opt.zero_grad()
+        loss.sum().backward()
+        state.opt.step()
+        return {"loss": loss, "balance": torch.stack(bals), "entropy_term": torch.stack(ents)}
+
+    def stages(self, state: CKILState, cfg: CKILConfig) -> Iterator[Stage[CKILState]]:
+        yield Stage("train", cfg.steps, self.update)
+
+    def policies(self, state: CKILState, cfg: CKILConfig) -> list[MLPPolicy]:
+        return state.mlp.policies()
 
     @staticmethod
     def _report_pi_star(stats: BalanceStatistics, log: TrainingLog) -> None:

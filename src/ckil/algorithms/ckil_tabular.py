@@ -1,7 +1,9 @@
 """Discrete-state CKIL (the paper's Appendix C) and tabular BC on the same grid.
 
-States are discretised by a uniform grid (:class:`ckil.envs.GridDiscretizer`; MountainCar-v0
-uses the paper's 15 x 15 grid over (position, velocity)). The estimators are counting
+States are discretised by a uniform grid (:class:`ckil.envs.GridDiscretizer`): the data's
+bounding box (``grid="data"``, the default) or the paper's MountainCar box over (position,
+velocity) (``grid="mountaincar"``, which the benchmark profiles set for MountainCar-v0; the
+algorithm itself knows no environment ids). The estimators are counting
 measures, equation (15)::
 
     T-hat(s' | s, a)     = eta(s, a, s')     / eta(s, a)
@@ -32,12 +34,17 @@ summed cross-entropy of the data's (cell, action) pairs.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
 
-from ckil.algorithms.base import Learner, TrainingLog, option, train_loop
+from ckil.algorithms.base import Learner, RunConfig, option
+from ckil.algorithms.engine import Batch, Runs, Stage
 from ckil.data.transitions import Transitions
 from ckil.envs.grid import GridDiscretizer, mountaincar_grid
 from ckil.errors import ConfigError, DataError
@@ -91,11 +98,8 @@ class CountingEstimator:
         return A, B
 
 
-def _grid(cfg: Any, data: Transitions) -> GridDiscretizer:
-    grid = cfg.grid
-    if grid == "auto":
-        grid = "mountaincar" if data.env_id == "MountainCar-v0" and data.obs_dim == 2 else "data"
-    if grid == "mountaincar":
+def _grid(cfg: CKILTabularConfig | BCTabularConfig, data: Transitions) -> GridDiscretizer:
+    if cfg.grid == "mountaincar":
         if data.obs_dim != 2:
             raise DataError(
                 f"grid 'mountaincar' needs 2-dimensional observations, got {data.obs_dim}"
@@ -112,11 +116,11 @@ def _grid(cfg: Any, data: Transitions) -> GridDiscretizer:
 
 
 @dataclass(frozen=True)
-class CKILTabularConfig:
+class CKILTabularConfig(RunConfig):
     grid: str = option(
-        "auto",
-        "state grid: mountaincar (the paper's box), data (the data's bounding box) or auto (mountaincar for MountainCar-v0 data, else data)",
-        choices=("auto", "mountaincar", "data"),
+        "data",
+        "state grid: data (the data's bounding box) or mountaincar (the paper's MountainCar box)",
+        choices=("mountaincar", "data"),
     )
     bins: int = option(15, "grid cells per state dimension", low=1)
     lr: float = option(0.5, "gradient-descent learning rate", low=0, low_open=True)
@@ -129,22 +133,41 @@ class CKILTabularConfig:
     seed: int = option(0, "seed (the method itself is deterministic)", low=0)
 
 
-class CKILTabular(Learner):
+@dataclass
+class TabularState:
+    """A logit table per grid cell, its optimiser, and (CKIL) the balance statistics."""
+
+    grid: GridDiscretizer
+    logits: Tensor
+    opt: torch.optim.Optimizer
+    cells: Tensor | None = None  # BC: the data's cells and actions
+    acts: Tensor | None = None
+    vis: Tensor | None = None  # CKIL: visited next cells, their weights and A, B
+    w: Tensor | None = None
+    A: Tensor | None = None
+    B: Tensor | None = None
+    lam: float = 0.0
+
+
+def _one_run(data: Sequence[Transitions], name: str) -> Transitions:
+    if len(data) != 1:
+        raise ValueError(f"{name} trains one run at a time (it is deterministic)")
+    return data[0]
+
+
+class CKILTabular(Learner[CKILTabularConfig, TabularState]):
     name = "ckil_tabular"
     Config = CKILTabularConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": {"loss_weighting": "sum"}}
 
-    def _fit(
-        self, data: Transitions, rng: np.random.Generator, progress: bool
-    ) -> tuple[Any, TrainingLog]:
-        import torch
-
-        c: CKILTabularConfig = self.config
-        q = data.quadruples()
+    def init_state(
+        self, data: Sequence[Transitions], cfg: CKILTabularConfig, runs: Runs
+    ) -> TabularState:
+        q = _one_run(data, self.name).quadruples()
         if len(q) == 0:
             raise DataError("ckil_tabular: the data holds no (s, a, s', a') tuple")
-        grid = _grid(c, data)
-        S, C = grid.n_states, data.n_actions
+        grid = _grid(cfg, data[0])
+        S, C = grid.n_states, data[0].n_actions
         est = CountingEstimator(S, C).fit(
             grid.index(q.states), q.actions, grid.index(q.next_states), q.next_actions
         )
@@ -152,38 +175,51 @@ class CKILTabular(Learner):
         visited = np.flatnonzero(est.eta_sas_.sum(axis=(0, 1)) > 0)
         A = torch.as_tensor(A_np[visited])
         B = torch.as_tensor(B_np[visited])
-        if c.loss_weighting == "normalized":
+        if cfg.loss_weighting == "normalized":
             w = 1.0 / B
-        elif c.loss_weighting == "mean":
+        elif cfg.loss_weighting == "mean":
             w = torch.full_like(B, 1.0 / (visited.size * C * len(q)))
         else:
             w = torch.ones_like(B)
         logits = torch.zeros((S, C), dtype=torch.float64, requires_grad=True)
-        opt = torch.optim.SGD([logits], lr=c.lr)
-        vis = torch.as_tensor(visited)
+        runs.logs[0].info.update({"visited_next_cells": int(visited.size), "n_tuples": len(q)})
+        return TabularState(
+            grid,
+            logits,
+            torch.optim.SGD([logits], lr=cfg.lr),
+            vis=torch.as_tensor(visited),
+            w=w,
+            A=A,
+            B=B,
+            lam=cfg.lam,
+        )
 
-        def step(t: int) -> dict[str, float]:
-            pi = torch.softmax(logits[vis], dim=1)
-            balance = (w[:, None] * (B[:, None] * pi * pi - 2 * A * pi)).sum()
-            entropy = c.lam * (pi * torch.log(pi.clamp_min(1e-30))).sum()
-            loss = balance + entropy
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            return {"loss": loss.item(), "balance": balance.item(), "entropy_term": entropy.item()}
+    def stages(self, state: TabularState, cfg: CKILTabularConfig) -> Any:
+        yield Stage("train", cfg.steps, self.update)
 
-        log = train_loop(self.name, c.steps, step, log_every=c.log_every, progress=progress)
-        log.info.update({"visited_next_cells": int(visited.size), "n_tuples": len(q)})
-        probs = torch.softmax(logits.detach(), dim=1).numpy()
-        return TabularPolicy(probs, grid), log
+    def update(self, state: TabularState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        """One full-batch gradient step on the balance objective."""
+        assert state.vis is not None and state.w is not None
+        assert state.A is not None and state.B is not None
+        pi = torch.softmax(state.logits[state.vis], dim=1)
+        balance = (state.w[:, None] * (state.B[:, None] * pi * pi - 2 * state.A * pi)).sum()
+        entropy = state.lam * (pi * torch.log(pi.clamp_min(1e-30))).sum()
+        loss = balance + entropy
+        state.opt.zero_grad()
+        loss.backward()
+        state.opt.step()
+        return {"loss": loss[None], "balance": balance[None], "entropy_term": entropy[None]}
+
+    def policies(self, state: TabularState, cfg: CKILTabularConfig) -> list[TabularPolicy]:
+        return [TabularPolicy(torch.softmax(state.logits.detach(), dim=1).numpy(), state.grid)]
 
 
 @dataclass(frozen=True)
-class BCTabularConfig:
+class BCTabularConfig(RunConfig):
     grid: str = option(
-        "auto",
-        "state grid: auto, mountaincar or data (as for ckil_tabular)",
-        choices=("auto", "mountaincar", "data"),
+        "data",
+        "state grid: data or mountaincar (as for ckil_tabular)",
+        choices=("mountaincar", "data"),
     )
     bins: int = option(15, "grid cells per state dimension", low=1)
     lr: float = option(0.5, "gradient-descent learning rate", low=0, low_open=True)
@@ -192,31 +228,35 @@ class BCTabularConfig:
     seed: int = option(0, "seed (the method itself is deterministic)", low=0)
 
 
-class BCTabular(Learner):
+class BCTabular(Learner[BCTabularConfig, TabularState]):
     name = "bc_tabular"
     Config = BCTabularConfig
 
-    def _fit(
-        self, data: Transitions, rng: np.random.Generator, progress: bool
-    ) -> tuple[Any, TrainingLog]:
-        import torch
-        import torch.nn.functional as F
-
-        c: BCTabularConfig = self.config
-        grid = _grid(c, data)
-        cells = torch.as_tensor(grid.index(data.states))
-        acts = torch.as_tensor(data.actions)
-        logits = torch.zeros(
-            (grid.n_states, data.n_actions), dtype=torch.float64, requires_grad=True
+    def init_state(
+        self, data: Sequence[Transitions], cfg: BCTabularConfig, runs: Runs
+    ) -> TabularState:
+        d = _one_run(data, self.name)
+        grid = _grid(cfg, d)
+        logits = torch.zeros((grid.n_states, d.n_actions), dtype=torch.float64, requires_grad=True)
+        return TabularState(
+            grid,
+            logits,
+            torch.optim.SGD([logits], lr=cfg.lr),
+            cells=torch.as_tensor(grid.index(d.states)),
+            acts=torch.as_tensor(d.actions),
         )
-        opt = torch.optim.SGD([logits], lr=c.lr)
 
-        def step(t: int) -> dict[str, float]:
-            loss = F.cross_entropy(logits[cells], acts, reduction="sum")
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            return {"loss": loss.item()}
+    def stages(self, state: TabularState, cfg: BCTabularConfig) -> Any:
+        yield Stage("train", cfg.steps, self.update)
 
-        log = train_loop(self.name, c.steps, step, log_every=c.log_every, progress=progress)
-        return TabularPolicy(torch.softmax(logits.detach(), dim=1).numpy(), grid), log
+    def update(self, state: TabularState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        """One full-batch gradient step on the summed cross-entropy."""
+        assert state.cells is not None and state.acts is not None
+        loss = F.cross_entropy(state.logits[state.cells], state.acts, reduction="sum")
+        state.opt.zero_grad()
+        loss.backward()
+        state.opt.step()
+        return {"loss": loss[None]}
+
+    def policies(self, state: TabularState, cfg: BCTabularConfig) -> list[TabularPolicy]:
+        return [TabularPolicy(torch.softmax(state.logits.detach(), dim=1).numpy(), state.grid)]

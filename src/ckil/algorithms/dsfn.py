@@ -47,9 +47,13 @@ Choices and deviations
   appendix does not name their activation); the feature network is tanh (appendix).
 * Step counts. The reference (``paper`` preset) trains the features 50,000 steps, each
   successor-feature fit 50,000 steps (batch 32) and each DQN 30,000 steps, for up to 10
-  rounds: about 900,000 updates, 15 to 30 minutes on one CPU core. The default budget is
-  5,000 pre-training steps, 2,000 successor-feature steps per policy and 3,000 DQN steps
-  per round for up to 5 rounds (about 32,000 updates, roughly a minute on one shared core).
+  rounds: about 900,000 updates. The default budget is 5,000 pre-training steps, 2,000
+  successor-feature steps per policy and 3,000 DQN steps per round for up to 5 rounds
+  (about 32,000 updates; docs/results/training_speed.md has measured times).
+* Stages (the engine's named phases): ``features``, then ``successor_features_0``, and per
+  round j ``dqn_j`` and ``successor_features_j``; the max-margin solution runs between them.
+  Runs are not batched (``fit_many`` fits them one after another): each run's loop stops
+  after its own number of rounds, and the max-margin QP between stages is per run.
 * All learning rates 3e-4 (the paper's Appendix G; the design card lists 1e-3 for the
   successor features).
 * Observations are standardised with the data's mean and std (``normalize_obs``).
@@ -58,12 +62,17 @@ Choices and deviations
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
 
-from ckil.algorithms.base import Learner, TrainingLog, batch_indices, obs_stats, option, train_loop
+from ckil.algorithms.base import Learner, RunConfig, obs_stats, option
+from ckil.algorithms.engine import Batch, RunData, Runs, Stage
 from ckil.data.transitions import Transitions
 from ckil.errors import DivergenceError
 from ckil.policies import MLPPolicy, build_mlp
@@ -79,7 +88,7 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class DSFNConfig:
+class DSFNConfig(RunConfig):
     gamma: float = option(0.99, "discount factor", low=0, high=1, low_open=True)
     rounds: int = option(5, "maximum number of max-margin rounds (DQN policies)", low=1)
     margin_tol: float = option(1e-3, "stop when the max-margin value t is at most this", low=0)
@@ -111,7 +120,6 @@ class DSFNConfig:
     )
     normalize_obs: bool = option(True, "standardise observations with the data's mean and std")
     log_every: int = option(100, "log the losses every this many updates", low=1)
-    seed: int = option(0, "seed for initialisation and minibatch sampling", low=0)
 
 
 # ----------------------------------------------------------------- the maths, as functions
@@ -136,8 +144,8 @@ def expert_feature_expectation(
 
 
 def successor_td_loss(
-    mu_sa: Any, phi_sa: Any, mu_next: Any, pi_next: Any, done: Any, gamma: float
-) -> Any:
+    mu_sa: Tensor, phi_sa: Tensor, mu_next: Tensor, pi_next: Tensor, done: Tensor, gamma: float
+) -> Tensor:
     """mean ‖μ(s,a) − [(1−γ)φ(s,a) + γ(1−d) Σ_a' π(a'|s') μ̄(s',a')]‖² / p.
 
     ``mu_sa``: (B, p); ``phi_sa``: (B, p); ``mu_next``: (B, K, p) target-network successor
@@ -148,7 +156,7 @@ def successor_td_loss(
     return ((mu_sa - target.detach()) ** 2).mean()
 
 
-def dqn_td_loss(q_sa: Any, reward: Any, q_next: Any, done: Any, gamma: float) -> Any:
+def dqn_td_loss(q_sa: Tensor, reward: Tensor, q_next: Tensor, done: Tensor, gamma: float) -> Tensor:
     """mean (Q(s,a) − [r + γ(1−d) max_a' Q̄(s',a')])²; ``q_next`` from the target network."""
     target = reward + gamma * (1.0 - done) * q_next.max(dim=1).values
     return ((q_sa - target.detach()) ** 2).mean()
@@ -188,25 +196,50 @@ def max_margin_weights(mu_e: np.ndarray, mus: np.ndarray) -> tuple[np.ndarray, f
 
 
 # ----------------------------------------------------------------------------- learner
-class _FeatureNet:
+class _FeatureNet(nn.Module):
     """tanh trunk -> φ(s); policy and next-state heads on φ(s)."""
 
     def __init__(self, d: int, k: int) -> None:
-        from torch import nn
-
+        super().__init__()
         self.trunk = nn.Sequential(nn.Linear(d, 128), nn.Tanh(), nn.Linear(128, 64), nn.Tanh())
         self.policy_head = nn.Sequential(nn.Linear(64, 128), nn.Tanh(), nn.Linear(128, k))
         self.next_head = nn.Sequential(nn.Linear(64, 128), nn.Tanh(), nn.Linear(128, d))
 
-    def parameters(self) -> list[Any]:
-        return [
-            *self.trunk.parameters(),
-            *self.policy_head.parameters(),
-            *self.next_head.parameters(),
-        ]
+
+@dataclass
+class _TD:
+    """The network a TD stage trains, its target copy and optimiser, and the stage's inputs."""
+
+    net: nn.Module
+    target: nn.Module
+    opt: torch.optim.Optimizer
+    pi_next: Tensor | None = None  # successor features: π_j(·|s') over the data
+    reward: Tensor | None = None  # DQN: (1 − γ) wᵀφ(s, a)
 
 
-class DSFN(Learner):
+@dataclass
+class DSFNState:
+    cfg: DSFNConfig
+    runs: Runs
+    data: RunData
+    mean: np.ndarray
+    std: np.ndarray
+    s: Tensor
+    s2: Tensor
+    a: Tensor
+    done: Tensor
+    feat: _FeatureNet
+    feat_opt: torch.optim.Optimizer
+    n_actions: int
+    phi_sa: Tensor = field(default_factory=lambda: torch.zeros(0))
+    trans: Transitions | None = None
+    td: _TD | None = None
+    td_name: str = "td"
+    nets: list[nn.Module] = field(default_factory=list)
+    chosen: int = 0
+
+
+class DSFN(Learner[DSFNConfig, DSFNState]):
     name = "dsfn"
     Config = DSFNConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {
@@ -218,173 +251,171 @@ class DSFN(Learner):
         }
     }
 
-    def _fit(
-        self, data: Transitions, rng: np.random.Generator, progress: bool
-    ) -> tuple[Any, TrainingLog]:
-        import torch
-        import torch.nn.functional as F
-
-        c: DSFNConfig = self.config
-        d, k, n = data.obs_dim, data.n_actions, len(data)
-        mean, std = obs_stats(data.states) if c.normalize_obs else (np.zeros(d), np.ones(d))
+    def init_state(self, data: Sequence[Transitions], cfg: DSFNConfig, runs: Runs) -> DSFNState:
+        if len(data) != 1:
+            raise ValueError("dsfn trains one run at a time")
+        t = data[0]
+        d, k = t.obs_dim, t.n_actions
+        mean, std = obs_stats(t.states) if cfg.normalize_obs else (np.zeros(d), np.ones(d))
         mean_t = torch.as_tensor(mean, dtype=torch.float32)
         std_t = torch.as_tensor(std, dtype=torch.float32)
-        s = (torch.as_tensor(data.states, dtype=torch.float32) - mean_t) / std_t
-        s2 = (torch.as_tensor(data.next_states, dtype=torch.float32) - mean_t) / std_t
-        a = torch.as_tensor(data.actions, dtype=torch.long)
-        done = torch.as_tensor(data.terminated, dtype=torch.float32)
-        log = TrainingLog()
+        s = (torch.as_tensor(t.states, dtype=torch.float32) - mean_t) / std_t
+        s2 = (torch.as_tensor(t.next_states, dtype=torch.float32) - mean_t) / std_t
+        a = torch.as_tensor(t.actions, dtype=torch.long)
+        done = torch.as_tensor(t.terminated, dtype=torch.float32)
+        (feat,) = runs.build(lambda: _FeatureNet(d, k))
+        rows = RunData.stack([{"i": torch.arange(len(t))}])
+        opt = torch.optim.Adam(feat.parameters(), lr=cfg.pretrain_lr)
+        return DSFNState(cfg, runs, rows, mean, std, s, s2, a, done, feat, opt, k, trans=t)
 
-        # 1. Features by BC pre-training.
-        feat = _FeatureNet(d, k)
-        opt = torch.optim.Adam(feat.parameters(), lr=c.pretrain_lr)
+    def _new_td(self, state: DSFNState, out: int, hidden: tuple[int, ...], lr: float) -> _TD:
+        (net,) = state.runs.build(lambda: build_mlp(state.s.shape[1], out, hidden, "elu"))
+        return _TD(net, copy.deepcopy(net), torch.optim.Adam(net.parameters(), lr=lr))
 
-        def pretrain_step(t: int) -> dict[str, float]:
-            idx = torch.as_tensor(batch_indices(rng, n, c.pretrain_batch))
-            h = feat.trunk(s[idx])
-            ce = F.cross_entropy(feat.policy_head(h), a[idx])
-            mse = F.mse_loss(feat.next_head(h), s2[idx])
-            loss = c.ce_weight * ce + c.mse_weight * mse
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            return {"pretrain_ce": ce.item(), "pretrain_mse": mse.item()}
+    # ------------------------------------------------------------------ updates
+    def update(self, state: DSFNState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        """One feature pre-training step: 0.7·CE(a) + 1.0·MSE(s')."""
+        assert batch is not None
+        c, idx = state.cfg, batch["i"][0]
+        h = state.feat.trunk(state.s[idx])
+        ce = F.cross_entropy(state.feat.policy_head(h), state.a[idx])
+        mse = F.mse_loss(state.feat.next_head(h), state.s2[idx])
+        loss = c.ce_weight * ce + c.mse_weight * mse
+        state.feat_opt.zero_grad()
+        loss.backward()
+        state.feat_opt.step()
+        return {"pretrain_ce": ce[None], "pretrain_mse": mse[None]}
 
-        train_loop(
-            self.name,
-            c.pretrain_steps,
-            pretrain_step,
-            log_every=c.log_every,
-            progress=progress,
-            log=log,
-            desc="dsfn features",
-        )
+    def sf_update(self, state: DSFNState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        """One successor-feature TD step for the current policy."""
+        td = state.td
+        assert batch is not None and td is not None and td.pi_next is not None
+        c, idx, k, pi_next = state.cfg, batch["i"][0], state.n_actions, td.pi_next
+        p = state.phi_sa.shape[1]
+        mu_sa = td.net(state.s[idx]).view(-1, k, p)[torch.arange(idx.shape[0]), state.a[idx]]
         with torch.no_grad():
-            phi_s = feat.trunk(s)
-            phi_sa = torch.cat([phi_s, F.one_hot(a, k).float()], dim=1)
-            bc_probs_next = torch.softmax(feat.policy_head(feat.trunk(s2)), dim=1)
-            bc_probs_first = torch.softmax(feat.policy_head(phi_s), dim=1)
-        p = phi_sa.shape[1]
+            mu_next = td.target(state.s2[idx]).view(-1, k, p)
+        loss = successor_td_loss(
+            mu_sa, state.phi_sa[idx], mu_next, pi_next[idx], state.done[idx], c.gamma
+        )
+        td.opt.zero_grad()
+        loss.backward()
+        td.opt.step()
+        if (step + 1) % c.target_update == 0:
+            td.target.load_state_dict(td.net.state_dict())
+        return {state.td_name: loss[None]}
 
+    def dqn_update(self, state: DSFNState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        """One batch-DQN step on the implied reward."""
+        td = state.td
+        assert batch is not None and td is not None and td.reward is not None
+        c, idx, reward = state.cfg, batch["i"][0], td.reward
+        q_sa = td.net(state.s[idx]).gather(1, state.a[idx, None]).squeeze(1)
+        with torch.no_grad():
+            q_next = td.target(state.s2[idx])
+        loss = dqn_td_loss(q_sa, reward[idx], q_next, state.done[idx], c.gamma)
+        td.opt.zero_grad()
+        loss.backward()
+        td.opt.step()
+        if (step + 1) % c.target_update == 0:
+            td.target.load_state_dict(td.net.state_dict())
+        return {state.td_name: loss[None]}
+
+    # ------------------------------------------------------------------- stages
+    def stages(self, state: DSFNState, cfg: DSFNConfig) -> Iterator[Stage[DSFNState]]:
+        log = state.runs.logs[0]
+        # 1. Features by BC pre-training.
+        yield Stage("features", cfg.pretrain_steps, self.update, state.data, cfg.pretrain_batch)
+        k, s, s2, a = state.n_actions, state.s, state.s2, state.a
+        with torch.no_grad():
+            phi_s = state.feat.trunk(s)
+            state.phi_sa = torch.cat([phi_s, F.one_hot(a, k).float()], dim=1)
+            bc_probs_next = torch.softmax(state.feat.policy_head(state.feat.trunk(s2)), dim=1)
+            bc_probs_first = torch.softmax(state.feat.policy_head(phi_s), dim=1)
+        p = state.phi_sa.shape[1]
+        t = state.trans
+        assert t is not None
         # 2. Expert feature expectation, and the initial states (first kept step per episode).
         mu_e = expert_feature_expectation(
-            phi_sa.numpy().astype(np.float64), data.episode, data.timestep, c.gamma
+            state.phi_sa.numpy().astype(np.float64), t.episode, t.timestep, cfg.gamma
         )
         first = np.array(
             [
-                np.flatnonzero(data.episode == e)[np.argmin(data.timestep[data.episode == e])]
-                for e in np.unique(data.episode)
+                np.flatnonzero(t.episode == e)[np.argmin(t.timestep[t.episode == e])]
+                for e in np.unique(t.episode)
             ]
         )
         s0 = s[torch.as_tensor(first)]
 
+        mus: list[np.ndarray] = []
+
         # 3. Successor features of a policy, given its action probabilities at s' and s0.
-        def successor_features(pi_next: Any, pi_first: Any, j: int) -> np.ndarray:
-            net = build_mlp(d, k * p, c.sf_hidden, "elu")
-            target = copy.deepcopy(net)
-            sf_opt = torch.optim.Adam(net.parameters(), lr=c.sf_lr)
-
-            def sf_step(t: int) -> dict[str, float]:
-                idx = torch.as_tensor(batch_indices(rng, n, c.sf_batch))
-                mu_sa = net(s[idx]).view(-1, k, p)[torch.arange(idx.shape[0]), a[idx]]
-                with torch.no_grad():
-                    mu_next = target(s2[idx]).view(-1, k, p)
-                loss = successor_td_loss(
-                    mu_sa, phi_sa[idx], mu_next, pi_next[idx], done[idx], c.gamma
-                )
-                sf_opt.zero_grad()
-                loss.backward()
-                sf_opt.step()
-                if (t + 1) % c.target_update == 0:
-                    target.load_state_dict(net.state_dict())
-                return {f"sf{j}_td": loss.item()}
-
-            train_loop(
-                self.name,
-                c.sf_steps,
-                sf_step,
-                log_every=c.log_every,
-                progress=progress,
-                log=log,
-                desc=f"dsfn successor features {j}",
+        def successor_features(
+            pi_next: Tensor, pi_first: Tensor, j: int
+        ) -> Iterator[Stage[DSFNState]]:
+            state.td = self._new_td(state, k * p, cfg.sf_hidden, cfg.sf_lr)
+            state.td.pi_next = pi_next
+            state.td_name = f"sf{j}_td"
+            yield Stage(
+                f"successor_features_{j}", cfg.sf_steps, self.sf_update, state.data, cfg.sf_batch
             )
             with torch.no_grad():
-                mu0 = (pi_first[:, :, None] * net(s0).view(-1, k, p)).sum(dim=1).mean(dim=0)
+                mu0 = (pi_first[:, :, None] * state.td.net(s0).view(-1, k, p)).sum(dim=1).mean(0)
             out = mu0.numpy().astype(np.float64)
             if not np.all(np.isfinite(out)):
                 raise DivergenceError(f"dsfn: successor features of policy {j} became non-finite")
-            return out
+            mus.append(out)
 
-        # 5. Batch DQN on the implied reward (1 − γ) wᵀφ(s, a).
-        def dqn(w: np.ndarray, j: int) -> Any:
-            net = build_mlp(d, k, c.dqn_hidden, "elu")
-            target = copy.deepcopy(net)
-            q_opt = torch.optim.Adam(net.parameters(), lr=c.dqn_lr)
-            reward = (1.0 - c.gamma) * (phi_sa @ torch.as_tensor(w, dtype=torch.float32))
-
-            def dqn_step(t: int) -> dict[str, float]:
-                idx = torch.as_tensor(batch_indices(rng, n, c.dqn_batch))
-                q_sa = net(s[idx]).gather(1, a[idx, None]).squeeze(1)
-                with torch.no_grad():
-                    q_next = target(s2[idx])
-                loss = dqn_td_loss(q_sa, reward[idx], q_next, done[idx], c.gamma)
-                q_opt.zero_grad()
-                loss.backward()
-                q_opt.step()
-                if (t + 1) % c.target_update == 0:
-                    target.load_state_dict(net.state_dict())
-                return {f"dqn{j}_td": loss.item()}
-
-            train_loop(
-                self.name,
-                c.dqn_steps,
-                dqn_step,
-                log_every=c.log_every,
-                progress=progress,
-                log=log,
-                desc=f"dsfn dqn {j}",
-            )
-            return net
-
-        def greedy(net: Any, x: Any) -> Any:
+        def greedy(net: nn.Module, x: Tensor) -> Tensor:
             with torch.no_grad():
                 return F.one_hot(net(x).argmax(dim=1), k).float()
 
-        if c.initial_policy == "uniform":
+        n = s.shape[0]
+        if cfg.initial_policy == "uniform":
             pi0_next, pi0_first = torch.full((n, k), 1.0 / k), torch.full((len(first), k), 1.0 / k)
         else:
             pi0_next, pi0_first = bc_probs_next, bc_probs_first[torch.as_tensor(first)]
-        mus = [successor_features(pi0_next, pi0_first, 0)]
-        nets: list[Any] = []
+        yield from successor_features(pi0_next, pi0_first, 0)
         rounds: list[dict[str, Any]] = []
-        for j in range(1, c.rounds + 1):
+        for j in range(1, cfg.rounds + 1):
             # 4. Max-margin weights against every policy so far.
             w, margin, lam = max_margin_weights(mu_e, np.stack(mus))
             rounds.append({"round": j, "margin": margin, "mixture_weights": lam.tolist()})
-            if margin <= c.margin_tol and nets:
+            if margin <= cfg.margin_tol and state.nets:
                 break  # converged: no direction separates μ_E from the policies so far
-            net = dqn(w, j)
-            nets.append(net)
-            mus.append(successor_features(greedy(net, s2), greedy(net, s0), j))
+            # 5. Batch DQN on the implied reward (1 − γ) wᵀφ(s, a).
+            state.td = self._new_td(state, k, cfg.dqn_hidden, cfg.dqn_lr)
+            state.td.reward = (1.0 - cfg.gamma) * (
+                state.phi_sa @ torch.as_tensor(w, dtype=torch.float32)
+            )
+            state.td_name = f"dqn{j}_td"
+            yield Stage(f"dqn_{j}", cfg.dqn_steps, self.dqn_update, state.data, cfg.dqn_batch)
+            net = state.td.net
+            state.nets.append(net)
+            yield from successor_features(greedy(net, s2), greedy(net, s0), j)
 
         dists = [float(np.linalg.norm(mu_e - m)) for m in mus]
-        chosen = len(nets) if c.output == "last" else 1 + int(np.argmin(dists[1:]))
+        chosen = len(state.nets) if cfg.output == "last" else 1 + int(np.argmin(dists[1:]))
         log.info.update(
             {
                 "rounds": rounds,
                 "feature_distance": dists,
                 "chosen_policy": chosen,
-                "n_policies": len(nets),
+                "n_policies": len(state.nets),
             }
         )
+        state.chosen = chosen
+
+    def policies(self, state: DSFNState, cfg: DSFNConfig) -> list[MLPPolicy]:
+        d, k = state.s.shape[1], state.n_actions
         policy = MLPPolicy(
             d,
             k,
-            c.dqn_hidden,
+            cfg.dqn_hidden,
             "elu",
-            mean,
-            std,
-            temperature=c.temperature,
-            net=nets[chosen - 1],
+            state.mean,
+            state.std,
+            temperature=cfg.temperature,
+            net=state.nets[state.chosen - 1],
         )
-        return policy, log
+        return [policy]

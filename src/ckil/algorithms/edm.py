@@ -48,28 +48,30 @@ Defaults and deviations from the reference code
 * State normalisation: standardised inputs by default (see above); the reference does not
   normalise. Readout: argmax of the logits.
 * Divergence: besides the non-finite check of every logged term, max |logsumexp f| over the
-  expert and SGLD batches is checked every update against ``max_abs_energy``, and the SGLD
-  samples against 1e6; exceeding either raises :class:`~ckil.errors.DivergenceError` naming
-  the term (nothing is clamped, which would hide it).
+  expert and SGLD batches (the logged term ``energy_max``) is checked at every log point
+  against ``max_abs_energy``, and the SGLD samples (``sgld_x_max``) against 1e6; exceeding
+  either raises :class:`~ckil.errors.DivergenceError` naming the term (nothing is clamped,
+  which would hide it).
+* Batched runs: each run has its own replay buffer, minibatches, re-initialisations
+  (numpy generator) and SGLD noise (torch generator).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+import torch
+from torch import Tensor
 
-from ckil.algorithms.base import (
-    Learner,
-    TrainingLog,
-    batch_indices,
-    check_bounded,
-    mlp_policy_for,
-    option,
-    train_loop,
-)
+from ckil.algorithms.base import Learner, MLPConfig, TrainConfig, option
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP
 from ckil.data.transitions import Transitions
+from ckil.policies import MLPPolicy
+
+__all__ = ["EDM", "EDMConfig", "edm_loss", "sgld"]
 
 # SGLD samples further than this from the origin (network-input coordinates) mean the chains
 # have run away; training stops with a DivergenceError naming them.
@@ -77,14 +79,11 @@ _MAX_X = 1e6
 
 
 @dataclass(frozen=True)
-class EDMConfig:
+class EDMConfig(TrainConfig, MLPConfig):
     hidden: tuple[int, ...] = option((64, 64), "hidden layer sizes of the policy/energy MLP")
-    activation: str = option("elu", "hidden activation", choices=("elu", "relu", "tanh"))
-    lr: float = option(1e-3, "Adam learning rate", low=0, low_open=True)
     batch_size: int = option(
         64, "expert minibatch size (capped at the data size) and SGLD batch size", low=1
     )
-    steps: int = option(10_000, "number of gradient updates", low=1)
     buffer_size: int = option(10_000, "SGLD replay buffer size (states)", low=1)
     sgld_steps: int = option(20, "SGLD steps per update", low=1)
     sgld_step: float = option(0.01, "SGLD step size on grad logsumexp f", low=0, low_open=True)
@@ -98,93 +97,123 @@ class EDMConfig:
         low=0,
         low_open=True,
     )
-    normalize_obs: bool = option(True, "standardise observations with the data's mean and std")
     max_abs_energy: float = option(
         1e4, "stop with a divergence error when |logsumexp f| exceeds this", low=0, low_open=True
     )
-    log_every: int = option(100, "log the loss terms every this many updates", low=1)
     seed: int = option(0, "seed for initialisation, minibatches and SGLD", low=0)
 
 
-def edm_loss(logits_p: Any, actions: Any, logits_q: Any) -> dict[str, Any]:
-    """L_pi + L_rho + L_rho^2 and its terms (torch scalars).
+def edm_loss(logits_p: Tensor, actions: Tensor, logits_q: Tensor) -> dict[str, Tensor]:
+    """L_pi + L_rho + L_rho^2 and its terms, one value per run.
 
     Args:
-        logits_p: ``(B, A)`` f(s_p) on expert states. actions: ``(B,)`` long expert actions.
-        logits_q: ``(M, A)`` f(s_q) on SGLD samples.
+        logits_p: ``(R, B, A)`` f(s_p) on expert states. actions: ``(R, B)`` long expert
+            actions. logits_q: ``(R, M, A)`` f(s_q) on SGLD samples.
+    Returns ``(R,)`` tensors (a leading run axis may be left out of every argument).
     """
-    import torch
-    import torch.nn.functional as F
-
-    loss_pi = F.cross_entropy(logits_p, actions)
-    lse_p = torch.logsumexp(logits_p, dim=1)
-    lse_q = torch.logsumexp(logits_q, dim=1)
-    loss_rho = lse_q.mean() - lse_p.mean()
+    loss_pi = -torch.log_softmax(logits_p, dim=-1).gather(-1, actions[..., None]).squeeze(-1)
+    loss_pi = loss_pi.mean(dim=-1)
+    lse_p = torch.logsumexp(logits_p, dim=-1)
+    lse_q = torch.logsumexp(logits_q, dim=-1)
+    loss_rho = lse_q.mean(dim=-1) - lse_p.mean(dim=-1)
     return {
         "loss": loss_pi + loss_rho + loss_rho**2,
         "loss_pi": loss_pi,
         "loss_rho": loss_rho,
-        "energy_data": -lse_p.mean(),
-        "energy_sgld": -lse_q.mean(),
+        "energy_data": -lse_p.mean(dim=-1),
+        "energy_sgld": -lse_q.mean(dim=-1),
     }
 
 
-def sgld(net: Any, x: Any, n_steps: int, step: float, noise: float) -> Any:
-    """``n_steps`` of x <- x + step * grad_x logsumexp net(x) + noise * N(0, I); detached."""
-    import torch
+def sgld(
+    net: Callable[[Tensor], Tensor],
+    x: Tensor,
+    n_steps: int,
+    step: float,
+    noise: float,
+    draw_noise: Callable[[Sequence[int]], Tensor] | None = None,
+) -> Tensor:
+    """``n_steps`` of x <- x + step * grad_x logsumexp net(x) + noise * N(0, I); detached.
 
+    ``x`` is ``(R, M, d)``; ``draw_noise(shape)`` gives the ``(R, M, d)`` normals (default
+    torch's global generator)."""
     x = x.detach().clone()
     for _ in range(n_steps):
         x.requires_grad_(True)
-        (g,) = torch.autograd.grad(torch.logsumexp(net(x), dim=1).sum(), x)
-        x = (x + step * g + noise * torch.randn_like(x)).detach()
+        (g,) = torch.autograd.grad(torch.logsumexp(net(x), dim=-1).sum(), x)
+        eps = torch.randn_like(x) if draw_noise is None else draw_noise(x.shape[1:])
+        x = (x + step * g + noise * eps).detach()
     return x
 
 
-class EDM(Learner):
+@dataclass
+class EDMState:
+    net: StackedMLP
+    opt: torch.optim.Optimizer
+    data: RunData
+    mlp: MLPRuns
+    buffer: Tensor
+    runs: Runs
+    cfg: EDMConfig
+
+
+class EDM(Learner[EDMConfig, EDMState]):
     name = "edm"
     Config = EDMConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": {"normalize_obs": False}}
+    batchable = True
 
-    def _fit(
-        self, data: Transitions, rng: np.random.Generator, progress: bool
-    ) -> tuple[Any, TrainingLog]:
-        import torch
-
-        c: EDMConfig = self.config
-        policy = mlp_policy_for(data, c)
-        net = policy.net
-        opt = torch.optim.Adam(net.parameters(), lr=c.lr)
+    def init_state(self, data: Sequence[Transitions], cfg: EDMConfig, runs: Runs) -> EDMState:
+        mlp = MLPRuns.build(data, cfg, runs)
+        opt = torch.optim.Adam(mlp.net.parameters(), lr=cfg.lr)
         # Network-input coordinates throughout: SGLD samples and the buffer live there.
-        x = policy.normalize(torch.as_tensor(data.states, dtype=torch.float32))
-        a = torch.as_tensor(data.actions, dtype=torch.long)
-        d, scale = data.obs_dim, c.sgld_init_scale
+        rows = RunData.stack(
+            [
+                {"x": mlp.normalized(r, d.states), "a": torch.as_tensor(d.actions)}
+                for r, d in enumerate(data)
+            ]
+        )
+        buffer = torch.stack(
+            [self._uniform(rng, cfg.buffer_size, mlp.obs_dim, cfg) for rng in runs.rngs]
+        )
+        return EDMState(mlp.net, opt, rows, mlp, buffer, runs, cfg)
 
-        def uniform(n: int) -> Any:
-            return torch.as_tensor(rng.uniform(-scale, scale, (n, d)), dtype=torch.float32)
+    @staticmethod
+    def _uniform(rng: np.random.Generator, n: int, d: int, cfg: EDMConfig) -> Tensor:
+        s = cfg.sgld_init_scale
+        return torch.as_tensor(rng.uniform(-s, s, (n, d)), dtype=torch.float32)
 
-        buffer = uniform(c.buffer_size)
+    def limits(self, cfg: EDMConfig) -> dict[str, float]:
+        return {"energy_max": cfg.max_abs_energy, "sgld_x_max": _MAX_X}
 
-        def step(t: int) -> dict[str, float]:
-            idx = torch.as_tensor(batch_indices(rng, len(data), c.batch_size))
-            slots = torch.as_tensor(rng.integers(0, c.buffer_size, size=c.batch_size))
-            start = buffer[slots]
+    def update(self, state: EDMState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        assert batch is not None
+        c, runs, d = state.cfg, state.runs, state.mlp.obs_dim
+        slots, starts = [], []
+        for r, rng in enumerate(runs.rngs):
+            sl = torch.as_tensor(rng.integers(0, c.buffer_size, size=c.batch_size))
+            start = state.buffer[r, sl]
             fresh = torch.as_tensor(rng.random(c.batch_size) < c.reinit_prob)
-            start[fresh] = uniform(int(fresh.sum()))
-            x_q = sgld(net, start, c.sgld_steps, c.sgld_step, c.sgld_noise)
-            check_bounded(self.name, t, "SGLD samples max|x|", float(x_q.abs().max()), _MAX_X)
-            buffer[slots] = x_q
-            logits_p, logits_q = net(x[idx]), net(x_q)
-            terms = edm_loss(logits_p, a[idx], logits_q)
-            opt.zero_grad()
-            terms["loss"].backward()
-            opt.step()
-            with torch.no_grad():
-                lse = torch.logsumexp(torch.cat([logits_p, logits_q]), dim=1)
-            check_bounded(
-                self.name, t, "energy max|logsumexp f|", float(lse.abs().max()), c.max_abs_energy
-            )
-            return {k: float(v.item()) for k, v in terms.items()}
+            start[fresh] = self._uniform(rng, int(fresh.sum()), d, c)
+            slots.append(sl)
+            starts.append(start)
+        x_q = sgld(
+            state.net, torch.stack(starts), c.sgld_steps, c.sgld_step, c.sgld_noise, runs.randn
+        )
+        for r, sl in enumerate(slots):
+            state.buffer[r, sl] = x_q[r]
+        logits_p, logits_q = state.net(batch["x"]), state.net(x_q)
+        terms = edm_loss(logits_p, batch["a"], logits_q)
+        state.opt.zero_grad()
+        terms["loss"].sum().backward()
+        state.opt.step()
+        with torch.no_grad():
+            lse = torch.logsumexp(torch.cat([logits_p, logits_q], dim=1), dim=-1)
+        return {
+            **terms,
+            "energy_max": lse.abs().amax(dim=1),
+            "sgld_x_max": x_q.abs().amax(dim=(1, 2)),
+        }
 
-        log = train_loop(self.name, c.steps, step, log_every=c.log_every, progress=progress)
-        return policy, log
+    def policies(self, state: EDMState, cfg: EDMConfig) -> list[MLPPolicy]:
+        return state.mlp.policies()

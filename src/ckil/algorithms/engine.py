@@ -275,25 +275,37 @@ class MLPRuns:
         runs: Runs,
         *,
         temperature: float = 1.0,
-        standardize: bool | None = None,
-        stats_states: Sequence[np.ndarray] | None = None,
     ) -> MLPRuns:
         """The policy MLPs a config describes (``hidden``, ``activation``,
-        ``normalize_obs``) for each run's data (``Transitions``); inputs standardised with
-        the run's states (or ``stats_states[r]``) when asked."""
-        from ckil.algorithms.base import obs_stats
-
+        ``normalize_obs``) for each run's data (``Transitions``), initialised per run."""
         d0 = data[0]
-        on = cfg.normalize_obs if standardize is None else standardize
-        means, stds = [], []
-        for r, d in enumerate(data):
-            states = d.states if stats_states is None else stats_states[r]
-            m, s = obs_stats(states) if on else (np.zeros(d.obs_dim), np.ones(d.obs_dim))
-            means.append(torch.as_tensor(m, dtype=torch.float32))
-            stds.append(torch.as_tensor(s, dtype=torch.float32))
         hidden = tuple(int(h) for h in cfg.hidden)
         net = StackedMLP.build(runs, d0.obs_dim, d0.n_actions, hidden, cfg.activation)
-        return cls(net, d0.obs_dim, d0.n_actions, hidden, cfg.activation, means, stds, temperature)
+        return cls.from_net(net, data, standardize=cfg.normalize_obs, temperature=temperature)
+
+    @classmethod
+    def from_net(
+        cls,
+        net: StackedMLP,
+        data: Sequence[Any],
+        *,
+        standardize: bool,
+        temperature: float = 1.0,
+    ) -> MLPRuns:
+        """Policies around an existing stacked net; inputs standardised with each run's
+        states (``data[r].states``) when ``standardize``."""
+        from ckil.algorithms.base import obs_stats
+
+        means, stds = [], []
+        for d in data:
+            m, s = obs_stats(d.states) if standardize else (np.zeros(d.obs_dim), np.ones(d.obs_dim))
+            means.append(torch.as_tensor(m, dtype=torch.float32))
+            stds.append(torch.as_tensor(s, dtype=torch.float32))
+        hidden = tuple(int(w.shape[1]) for w in net.weights[:-1])
+        n_actions = int(net.weights[-1].shape[1])
+        return cls(
+            net, data[0].obs_dim, n_actions, hidden, net.activation, means, stds, temperature
+        )
 
     def normalized(self, r: int, states: np.ndarray) -> Tensor:
         """Run r's network inputs for ``states`` (float32, as the policy computes them)."""
@@ -317,6 +329,22 @@ class MLPRuns:
             )
             for r in range(len(self.means))
         ]
+
+
+def transition_rows(data: Sequence[Any], mlp: MLPRuns) -> RunData:
+    """The rows most learners sample: standardised s (``"s"``) and s' (``"s2"``), the action
+    (``"a"``) and the terminal flag as a float (``"d"``), per run."""
+    return RunData.stack(
+        [
+            {
+                "s": mlp.normalized(r, d.states),
+                "s2": mlp.normalized(r, d.next_states),
+                "a": torch.as_tensor(d.actions, dtype=torch.long),
+                "d": torch.as_tensor(d.terminated, dtype=torch.float32),
+            }
+            for r, d in enumerate(data)
+        ]
+    )
 
 
 # ------------------------------------------------------------------------- the loop

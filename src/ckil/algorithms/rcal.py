@@ -30,36 +30,29 @@ Defaults and deviations
 * State normalisation: standardised inputs by default (``normalize_obs``), as ckil's BC.
 * Readout: argmax of the logits.
 * Divergence: besides the non-finite check of every logged term, max |f| over the minibatch
-  is checked every update against ``max_abs_logit``; exceeding it raises
-  :class:`~ckil.errors.DivergenceError` naming the logits.
+  (the logged term ``logits_max``) is checked at every log point against ``max_abs_logit``;
+  exceeding it raises :class:`~ckil.errors.DivergenceError` naming the logits.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-import numpy as np
+import torch
+from torch import Tensor
 
-from ckil.algorithms.base import (
-    Learner,
-    TrainingLog,
-    batch_indices,
-    check_bounded,
-    mlp_policy_for,
-    option,
-    train_loop,
-)
+from ckil.algorithms.base import Learner, MLPConfig, TrainConfig, option
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP, transition_rows
 from ckil.data.transitions import Transitions
+from ckil.policies import MLPPolicy
+
+__all__ = ["RCAL", "RCALConfig", "next_state_value", "rcal_loss"]
 
 
 @dataclass(frozen=True)
-class RCALConfig:
-    hidden: tuple[int, ...] = option((64, 64), "hidden layer sizes of the policy MLP")
-    activation: str = option("elu", "hidden activation", choices=("elu", "relu", "tanh"))
-    lr: float = option(1e-3, "Adam learning rate", low=0, low_open=True)
-    batch_size: int = option(64, "minibatch size (capped at the number of transitions)", low=1)
-    steps: int = option(10_000, "number of gradient updates", low=1)
+class RCALConfig(TrainConfig, MLPConfig):
     gamma: float = option(0.99, "discount factor", low=0, high=1)
     reward_reg: float = option(1e-2, "lambda: weight of mean |implied reward|", low=0)
     next_value: str = option(
@@ -67,91 +60,95 @@ class RCALConfig:
         "V(s'): soft maximum logsumexp f(s') or softmax-weighted mean of f(s')",
         choices=("logsumexp", "softmax_mean"),
     )
-    normalize_obs: bool = option(True, "standardise observations with the data's mean and std")
     max_abs_logit: float = option(
         1e4, "stop with a divergence error when |f(s)| exceeds this", low=0, low_open=True
     )
-    log_every: int = option(100, "log the loss terms every this many updates", low=1)
-    seed: int = option(0, "seed for initialisation and minibatch sampling", low=0)
 
 
-def next_state_value(logits_next: Any, kind: str = "logsumexp") -> Any:
-    """V(s') from f(s'): ``logsumexp`` or ``softmax_mean`` (sum_a' pi(a'|s') f(s')[a'])."""
-    import torch
-
+def next_state_value(logits_next: Tensor, kind: str = "logsumexp") -> Tensor:
+    """V(s') from f(s') over the last axis: ``logsumexp`` or ``softmax_mean``
+    (sum_a' pi(a'|s') f(s')[a'])."""
     if kind == "logsumexp":
-        return torch.logsumexp(logits_next, dim=1)
+        return torch.logsumexp(logits_next, dim=-1)
     if kind == "softmax_mean":
-        return (torch.softmax(logits_next, dim=1) * logits_next).sum(dim=1)
+        return (torch.softmax(logits_next, dim=-1) * logits_next).sum(dim=-1)
     raise ValueError(f"unknown next_value {kind!r}")
 
 
 def rcal_loss(
-    logits: Any,
-    logits_next: Any,
-    actions: Any,
-    terminated: Any,
+    logits: Tensor,
+    logits_next: Tensor,
+    actions: Tensor,
+    terminated: Tensor,
     *,
     gamma: float,
     reward_reg: float,
     next_value: str = "logsumexp",
-) -> dict[str, Any]:
-    """CE + reward_reg * mean |R_hat| and its terms (torch scalars).
+) -> dict[str, Tensor]:
+    """CE + reward_reg * mean |R_hat| and its terms, one value per run.
 
     Args:
-        logits: ``(B, A)`` f(s). logits_next: ``(B, A)`` f(s'). actions: ``(B,)`` long.
-        terminated: ``(B,)`` float, 1 where s' is a true terminal state.
+        logits: ``(R, B, A)`` f(s). logits_next: ``(R, B, A)`` f(s'). actions: ``(R, B)``
+            long. terminated: ``(R, B)`` float, 1 where s' is a true terminal state.
+    Returns ``(R,)`` tensors (a leading run axis may be left out of every argument).
     """
-    import torch.nn.functional as F
-
-    ce = F.cross_entropy(logits, actions)
+    logp = torch.log_softmax(logits, dim=-1)
+    f_a = logits.gather(-1, actions[..., None]).squeeze(-1)
+    ce = -logp.gather(-1, actions[..., None]).squeeze(-1).mean(dim=-1)
     v_next = next_state_value(logits_next, next_value)
-    r_hat = logits.gather(1, actions[:, None]).squeeze(1) - gamma * (1.0 - terminated) * v_next
-    sparsity = r_hat.abs().mean()
+    r_hat = f_a - gamma * (1.0 - terminated) * v_next
+    sparsity = r_hat.abs().mean(dim=-1)
     return {
         "loss": ce + reward_reg * sparsity,
         "ce": ce,
         "reward_abs": sparsity,
-        "reward": r_hat.mean(),
+        "reward": r_hat.mean(dim=-1),
     }
 
 
-class RCAL(Learner):
+@dataclass
+class RCALState:
+    net: StackedMLP
+    opt: torch.optim.Optimizer
+    data: RunData
+    mlp: MLPRuns
+    cfg: RCALConfig
+
+
+class RCAL(Learner[RCALConfig, RCALState]):
     name = "rcal"
     Config = RCALConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": {"normalize_obs": False}}
+    batchable = True
 
-    def _fit(
-        self, data: Transitions, rng: np.random.Generator, progress: bool
-    ) -> tuple[Any, TrainingLog]:
-        import torch
+    def init_state(self, data: Sequence[Transitions], cfg: RCALConfig, runs: Runs) -> RCALState:
+        mlp = MLPRuns.build(data, cfg, runs)
+        opt = torch.optim.Adam(mlp.net.parameters(), lr=cfg.lr)
+        return RCALState(mlp.net, opt, transition_rows(data, mlp), mlp, cfg)
 
-        c: RCALConfig = self.config
-        policy = mlp_policy_for(data, c)
-        opt = torch.optim.Adam(policy.net.parameters(), lr=c.lr)
-        s = torch.as_tensor(data.states, dtype=torch.float32)
-        s2 = torch.as_tensor(data.next_states, dtype=torch.float32)
-        a = torch.as_tensor(data.actions, dtype=torch.long)
-        d = torch.as_tensor(data.terminated, dtype=torch.float32)
+    def limits(self, cfg: RCALConfig) -> dict[str, float]:
+        return {"logits_max": cfg.max_abs_logit}
 
-        def step(t: int) -> dict[str, float]:
-            idx = torch.as_tensor(batch_indices(rng, len(data), c.batch_size))
-            f, f_next = policy.logits_t(s[idx]), policy.logits_t(s2[idx])
-            terms = rcal_loss(
-                f,
-                f_next,
-                a[idx],
-                d[idx],
-                gamma=c.gamma,
-                reward_reg=c.reward_reg,
-                next_value=c.next_value,
-            )
-            opt.zero_grad()
-            terms["loss"].backward()
-            opt.step()
-            f_max = float(torch.maximum(f.detach().abs().max(), f_next.detach().abs().max()))
-            check_bounded(self.name, t, "logits max|f|", f_max, c.max_abs_logit)
-            return {k: float(v.item()) for k, v in terms.items()}
+    def update(self, state: RCALState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        assert batch is not None
+        c = state.cfg
+        f, f_next = state.net(batch["s"]), state.net(batch["s2"])
+        terms = rcal_loss(
+            f,
+            f_next,
+            batch["a"],
+            batch["d"],
+            gamma=c.gamma,
+            reward_reg=c.reward_reg,
+            next_value=c.next_value,
+        )
+        state.opt.zero_grad()
+        terms["loss"].sum().backward()
+        state.opt.step()
+        big = torch.maximum(
+            f.detach().abs().amax(dim=(1, 2)), f_next.detach().abs().amax(dim=(1, 2))
+        )
+        return {**terms, "logits_max": big}
 
-        log = train_loop(self.name, c.steps, step, log_every=c.log_every, progress=progress)
-        return policy, log
+    def policies(self, state: RCALState, cfg: RCALConfig) -> list[MLPPolicy]:
+        return state.mlp.policies()

@@ -10,10 +10,10 @@ Networks
   one-hot), MLP 2 x 64 ReLU, orthogonal initialisation, scalar output.
 * Actor: categorical logits MLP over ``s_norm``, 2 x 64 ReLU, orthogonal initialisation.
 * Width: the paper's Appendix G ran both networks with 64-unit layers; the reference code
-  uses 256. The default follows the paper (it is also ~4x cheaper on CPU: about 6 ms against
-  25 ms per update, measured on the shared 1-core machine); the ``reference_code`` preset
-  sets 2 x 256. The paper also mentions two more 64-unit layers after the action is merged
-  into ν; ckil's ν takes the action at its input, as the reference code does.
+  uses 256. The default follows the paper (it is also several times cheaper on CPU;
+  docs/results/training_speed.md); the ``reference_code`` preset sets 2 x 256. The paper
+  also mentions two more 64-unit layers after the action is merged into ν; ckil's ν takes
+  the action at its input, as the reference code does.
 * The actor's action enters ν as a straight-through Gumbel-softmax sample (``gumbel_hard``,
   default true): the forward value is an exact one-hot, like the expert's actions, and the
   gradient is that of the relaxed sample (temperature ``gumbel_temperature``, default 1.0,
@@ -62,16 +62,24 @@ Defaults and deviations
 * Readout: argmax of the actor's logits (deterministic evaluation); the returned
   :class:`~ckil.policies.MLPPolicy` is the actor.
 * Final checkpoint; no model selection.
+* Batched runs: each run draws its own minibatches, Gumbel noise and interpolation weights
+  from its own generators.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
 
-from ckil.algorithms.base import Learner, TrainingLog, batch_indices, obs_stats, option, train_loop
+from ckil.algorithms.base import Learner, RunConfig, option
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP
 from ckil.data.transitions import Transitions
 from ckil.policies import MLPPolicy, build_mlp
 
@@ -85,7 +93,7 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class ValueDICEConfig:
+class ValueDICEConfig(RunConfig):
     nu_hidden: tuple[int, ...] = option((64, 64), "hidden layer sizes of the ν network")
     actor_hidden: tuple[int, ...] = option((64, 64), "hidden layer sizes of the actor")
     nu_lr: float = option(1e-3, "Adam learning rate of ν", low=0, low_open=True)
@@ -107,49 +115,56 @@ class ValueDICEConfig:
     )
     orth_reg: float = option(1e-4, "orthogonal regularisation of the actor", low=0)
     normalize_obs: bool = option(True, "standardise states with the expert mean and std")
-    log_every: int = option(100, "log the loss every this many updates", low=1)
-    seed: int = option(0, "seed for initialisation and minibatch sampling", low=0)
 
 
-def valuedice_objective(nu_expert: Any, nu_next: Any, nu_init: Any, gamma: float) -> Any:
-    """J = log mean exp(ν(s,a_E) − γ ν(s',a'_π)) − (1 − γ) mean ν(s0, a0_π) (1-D tensors)."""
-    import math
-
-    import torch
-
+def valuedice_objective(
+    nu_expert: Tensor, nu_next: Tensor, nu_init: Tensor, gamma: float
+) -> Tensor:
+    """J = log mean exp(ν(s,a_E) − γ ν(s',a'_π)) − (1 − γ) mean ν(s0, a0_π), the means over
+    the last (batch) axis: ``(R, B)`` inputs give ``(R,)``."""
     diff = nu_expert - gamma * nu_next
-    nonlinear = torch.logsumexp(diff, dim=0) - math.log(diff.shape[0])
-    return nonlinear - (1.0 - gamma) * nu_init.mean()
+    nonlinear = torch.logsumexp(diff, dim=-1) - math.log(diff.shape[-1])
+    return nonlinear - (1.0 - gamma) * nu_init.mean(dim=-1)
 
 
-def actor_action_vector(logits: Any, temperature: float, hard: bool) -> Any:
-    """The actor's action as ν sees it: a Gumbel-softmax sample of ``softmax(logits)``.
+def actor_action_vector(
+    logits: Tensor,
+    temperature: float,
+    hard: bool,
+    exponential: Callable[[Sequence[int]], Tensor] | None = None,
+) -> Tensor:
+    """The actor's action as ν sees it: a Gumbel-softmax sample of ``softmax(logits)``,
+    ``softmax((logits + g) / temperature)`` with g = −log E, E ~ Exp(1) drawn by
+    ``exponential(shape)`` for the shape without the run axis (default: torch's global
+    generator, as ``torch.nn.functional.gumbel_softmax``).
 
     ``hard``: straight-through, i.e. the forward value is the one-hot of the sampled action
     (indistinguishable in form from an expert action) and the gradient is the relaxed
     sample's. Otherwise the relaxed sample itself."""
-    import torch.nn.functional as F
+    if exponential is None:
+        return F.gumbel_softmax(logits, tau=temperature, hard=hard)
+    gumbels = -exponential(logits.shape[1:]).log()
+    soft = torch.softmax((logits + gumbels) / temperature, dim=-1)
+    if not hard:
+        return soft
+    one_hot = F.one_hot(soft.argmax(dim=-1), soft.shape[-1]).to(soft.dtype)
+    return one_hot - soft.detach() + soft
 
-    return F.gumbel_softmax(logits, tau=temperature, hard=hard)
 
-
-def orthogonal_regularization(layers: list[Any], coef: float) -> Any:
-    """coef · Σ_layers Σ_{i≠j} (W Wᵀ)_{ij}² over the given Linear layers."""
-    import torch
-
-    total = torch.zeros(())
-    for layer in layers:
-        w = layer.weight
-        prod = w @ w.T
-        off = prod * (1.0 - torch.eye(prod.shape[0]))
-        total = total + (off**2).sum()
+def orthogonal_regularization(weights: Sequence[Tensor], coef: float) -> Tensor:
+    """coef · Σ_layers Σ_{i≠j} (W Wᵀ)_{ij}² over the given weight matrices, per run:
+    ``(R, out, in)`` weights give ``(R,)`` (``(out, in)`` weights a scalar)."""
+    total: Tensor | None = None
+    for w in weights:
+        prod = w @ w.transpose(-1, -2)
+        off = prod * (1.0 - torch.eye(prod.shape[-1]))
+        term = (off**2).sum(dim=(-1, -2))
+        total = term if total is None else total + term
+    assert total is not None
     return coef * total
 
 
-def _orthogonal_init(net: Any) -> None:
-    import torch
-    from torch import nn
-
+def _orthogonal_init(net: nn.Module) -> None:
     for m in net.modules():
         if isinstance(m, nn.Linear):
             nn.init.orthogonal_(m.weight)
@@ -157,106 +172,144 @@ def _orthogonal_init(net: Any) -> None:
                 m.bias.zero_()
 
 
-class ValueDICE(Learner):
+@dataclass
+class ValueDICEState:
+    actor: StackedMLP
+    nu: StackedMLP
+    actor_opt: torch.optim.Optimizer
+    nu_opt: torch.optim.Optimizer
+    data: RunData
+    mlp: MLPRuns
+    runs: Runs
+    cfg: ValueDICEConfig
+
+
+def _rows(data: Transitions, mlp: MLPRuns, r: int) -> dict[str, Tensor]:
+    """Every expert transition, then one absorbing -> absorbing row per terminal."""
+    d, k = data.obs_dim, data.n_actions
+    n_term = int(data.terminated.sum())
+    zeros_s = np.zeros((n_term, d))
+    s_raw = np.concatenate([data.states, zeros_s])
+    s2_raw = np.concatenate([data.next_states, zeros_s])
+    abs_s = np.concatenate([np.zeros(len(data), bool), np.ones(n_term, bool)])
+    abs_s2 = np.concatenate([data.terminated, np.ones(n_term, bool)])
+    a_e = np.concatenate([data.actions, np.zeros(n_term, np.int64)])
+    has_a2 = np.concatenate([data.has_next_action, np.zeros(n_term, bool)])
+    a2_e = np.concatenate([np.maximum(data.next_actions, 0), np.zeros(n_term, np.int64)])
+    live_s = torch.as_tensor(~abs_s, dtype=torch.float32)[:, None]
+    live_s2 = torch.as_tensor(~abs_s2, dtype=torch.float32)[:, None]
+    sn, sn2 = mlp.normalized(r, s_raw), mlp.normalized(r, s2_raw)
+    return {
+        "sn": sn,  # actor input (absorbing rows too; their action is masked out below)
+        "sn2": sn2,
+        "live": live_s,
+        "live2": live_s2,
+        "onehot": F.one_hot(torch.as_tensor(a_e), k).float() * live_s,
+        "onehot2": F.one_hot(torch.as_tensor(a2_e), k).float() * live_s2,
+        "known2": torch.as_tensor(has_a2 & ~abs_s2, dtype=torch.float32)[:, None],
+    }
+
+
+def _nu_in(sn: Tensor, live: Tensor, a_vec: Tensor) -> Tensor:
+    # Absorbing rows: zero state, indicator 1, zero action.
+    return torch.cat([sn * live, 1.0 - live, a_vec * live], dim=-1)
+
+
+class ValueDICE(Learner[ValueDICEConfig, ValueDICEState]):
     name = "valuedice"
     Config = ValueDICEConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         "reference_code": {"nu_hidden": (256, 256), "actor_hidden": (256, 256)}
     }
+    batchable = True
 
-    def _fit(
-        self, data: Transitions, rng: np.random.Generator, progress: bool
-    ) -> tuple[Any, TrainingLog]:
-        import torch
-        import torch.nn.functional as F
-        from torch import nn
+    def group_key(self, data: Transitions, cfg: ValueDICEConfig) -> Any:
+        return min(cfg.batch_size, len(data) + int(data.terminated.sum()))
 
-        c: ValueDICEConfig = self.config
-        d, k = data.obs_dim, data.n_actions
-        mean, std = obs_stats(data.states) if c.normalize_obs else (np.zeros(d), np.ones(d))
-        actor = MLPPolicy(d, k, c.actor_hidden, "relu", mean, std)
-        _orthogonal_init(actor.net)
-        nu = build_mlp(d + 1 + k, 1, c.nu_hidden, "relu")
-        _orthogonal_init(nu)
+    def init_state(
+        self, data: Sequence[Transitions], cfg: ValueDICEConfig, runs: Runs
+    ) -> ValueDICEState:
+        d, k = data[0].obs_dim, data[0].n_actions
 
-        # Rows: every expert transition, then one absorbing -> absorbing row per terminal.
-        n_term = int(data.terminated.sum())
-        zeros_s = np.zeros((n_term, d))
-        s_raw = np.concatenate([data.states, zeros_s])
-        s2_raw = np.concatenate([data.next_states, zeros_s])
-        abs_s = np.concatenate([np.zeros(len(data), bool), np.ones(n_term, bool)])
-        abs_s2 = np.concatenate([data.terminated, np.ones(n_term, bool)])
-        a_e = np.concatenate([data.actions, np.zeros(n_term, np.int64)])
-        has_a2 = np.concatenate([data.has_next_action, np.zeros(n_term, bool)])
-        a2_e = np.concatenate([np.maximum(data.next_actions, 0), np.zeros(n_term, np.int64)])
+        def nets() -> tuple[nn.Module, nn.Module]:
+            actor = build_mlp(d, k, cfg.actor_hidden, "relu")
+            _orthogonal_init(actor)
+            nu = build_mlp(d + 1 + k, 1, cfg.nu_hidden, "relu")
+            _orthogonal_init(nu)
+            return actor, nu
 
-        def tt(x: np.ndarray) -> Any:
-            return torch.as_tensor(x, dtype=torch.float32)
+        built = runs.build(nets)
+        actor = StackedMLP.from_modules([b[0] for b in built], "relu")
+        nu = StackedMLP.from_modules([b[1] for b in built], "relu")
+        mlp = MLPRuns.from_net(actor, data, standardize=cfg.normalize_obs)
+        rows = RunData.stack([_rows(t, mlp, r) for r, t in enumerate(data)])
+        runs.info("absorbing_transitions", [int(t.terminated.sum()) for t in data])
+        return ValueDICEState(
+            actor,
+            nu,
+            torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr),
+            torch.optim.Adam(nu.parameters(), lr=cfg.nu_lr),
+            rows,
+            mlp,
+            runs,
+            cfg,
+        )
 
-        s_t, s2_t = tt(s_raw), tt(s2_raw)
-        live_s, live_s2 = tt(~abs_s)[:, None], tt(~abs_s2)[:, None]
-        flag_s, flag_s2 = 1.0 - live_s, 1.0 - live_s2
-        onehot_e = F.one_hot(torch.as_tensor(a_e), k).float() * live_s
-        onehot_e2 = F.one_hot(torch.as_tensor(a2_e), k).float() * live_s2
-        known_a2 = tt(has_a2 & ~abs_s2)[:, None]
+    def update(self, state: ValueDICEState, batch: Batch | None, step: int) -> dict[str, Tensor]:
+        assert batch is not None
+        c, runs, nu = state.cfg, state.runs, state.nu
 
-        def nu_in(s: Any, live: Any, flag: Any, a_vec: Any) -> Any:
-            # Absorbing rows: zero state, indicator 1, zero action.
-            return torch.cat([actor.normalize(s) * live, flag, a_vec * live], dim=1)
-
-        nu_opt = torch.optim.Adam(nu.parameters(), lr=c.nu_lr)
-        actor_opt = torch.optim.Adam(actor.net.parameters(), lr=c.actor_lr)
-        hidden_layers = [m for m in actor.net if isinstance(m, nn.Linear)][:-1]
-        nu_params = list(nu.parameters())
-        actor_params = list(actor.net.parameters())
-        n_rows = s_t.shape[0]
-
-        def relaxed(s: Any) -> Any:
-            return actor_action_vector(actor.logits_t(s), c.gumbel_temperature, c.gumbel_hard)
-
-        def step(t: int) -> dict[str, float]:
-            idx = torch.as_tensor(batch_indices(rng, n_rows, c.batch_size))
-            s, s2 = s_t[idx], s2_t[idx]
-            ls, ls2, fs, fs2 = live_s[idx], live_s2[idx], flag_s[idx], flag_s2[idx]
-            a_pi0 = relaxed(s)
-            a_pi2 = relaxed(s2)
-            x_e = nu_in(s, ls, fs, onehot_e[idx])
-            x_next = nu_in(s2, ls2, fs2, a_pi2)
-            x_init = nu_in(s, ls, fs, a_pi0)
-            j = valuedice_objective(
-                nu(x_e).squeeze(1), nu(x_next).squeeze(1), nu(x_init).squeeze(1), c.gamma
+        def exponential(shape: Sequence[int]) -> Tensor:
+            return torch.stack(
+                [torch.empty(*shape).exponential_(generator=g) for g in runs.generators]
             )
-            terms = {"J": j}
-            nu_loss = j
-            if c.grad_penalty_mode == "interpolate" and c.grad_penalty > 0:
-                kn = known_a2[idx]
-                a2_ref = onehot_e2[idx] * kn + a_pi2.detach() * (1.0 - kn)
-                alpha = torch.rand(s.shape[0], 1)
-                x_pi = nu_in(s, ls, fs, a_pi0.detach())
-                x_pi2 = nu_in(s2, ls2, fs2, a_pi2.detach())
-                inter = torch.cat(
-                    [
-                        alpha * x_e.detach() + (1 - alpha) * x_pi,
-                        alpha * nu_in(s2, ls2, fs2, a2_ref) + (1 - alpha) * x_pi2,
-                    ]
-                ).requires_grad_(True)
-                (g,) = torch.autograd.grad(nu(inter).sum(), inter, create_graph=True)
-                gp = ((torch.linalg.norm(g + 1e-8, dim=1) - 1.0) ** 2).mean()
-                terms["grad_penalty"] = gp
-                nu_loss = nu_loss + c.grad_penalty * gp
-            orth = orthogonal_regularization(hidden_layers, c.orth_reg)
-            actor_loss = -j + orth
-            terms["orth_reg"] = orth
-            nu_grads = torch.autograd.grad(nu_loss, nu_params, retain_graph=True)
-            actor_grads = torch.autograd.grad(actor_loss, actor_params)
-            for p, g_ in zip(nu_params, nu_grads, strict=True):
-                p.grad = g_
-            for p, g_ in zip(actor_params, actor_grads, strict=True):
-                p.grad = g_
-            nu_opt.step()
-            actor_opt.step()
-            return {key: float(v.item()) for key, v in terms.items()}
 
-        log = train_loop(self.name, c.steps, step, log_every=c.log_every, progress=progress)
-        log.info["absorbing_transitions"] = n_term
-        return actor, log
+        def relaxed(sn: Tensor) -> Tensor:
+            return actor_action_vector(
+                state.actor(sn), c.gumbel_temperature, c.gumbel_hard, exponential
+            )
+
+        sn, sn2, ls, ls2 = batch["sn"], batch["sn2"], batch["live"], batch["live2"]
+        a_pi0 = relaxed(sn)
+        a_pi2 = relaxed(sn2)
+        x_e = _nu_in(sn, ls, batch["onehot"])
+        x_next = _nu_in(sn2, ls2, a_pi2)
+        x_init = _nu_in(sn, ls, a_pi0)
+        j = valuedice_objective(
+            nu(x_e).squeeze(-1), nu(x_next).squeeze(-1), nu(x_init).squeeze(-1), c.gamma
+        )
+        terms = {"J": j}
+        nu_loss = j
+        if c.grad_penalty_mode == "interpolate" and c.grad_penalty > 0:
+            kn = batch["known2"]
+            a2_ref = batch["onehot2"] * kn + a_pi2.detach() * (1.0 - kn)
+            alpha = runs.rand((sn.shape[1], 1))
+            x_pi = _nu_in(sn, ls, a_pi0.detach())
+            x_pi2 = _nu_in(sn2, ls2, a_pi2.detach())
+            inter = torch.cat(
+                [
+                    alpha * x_e.detach() + (1 - alpha) * x_pi,
+                    alpha * _nu_in(sn2, ls2, a2_ref) + (1 - alpha) * x_pi2,
+                ],
+                dim=1,
+            ).requires_grad_(True)
+            (g,) = torch.autograd.grad(nu(inter).sum(), inter, create_graph=True)
+            gp = ((torch.linalg.norm(g + 1e-8, dim=-1) - 1.0) ** 2).mean(dim=-1)
+            terms["grad_penalty"] = gp
+            nu_loss = nu_loss + c.grad_penalty * gp
+        orth = orthogonal_regularization(state.actor.weights[:-1], c.orth_reg)
+        actor_loss = -j + orth
+        terms["orth_reg"] = orth
+        nu_params, actor_params = nu.parameters(), state.actor.parameters()
+        nu_grads = torch.autograd.grad(nu_loss.sum(), nu_params, retain_graph=True)
+        actor_grads = torch.autograd.grad(actor_loss.sum(), actor_params)
+        for p, g_ in zip(nu_params, nu_grads, strict=True):
+            p.grad = g_
+        for p, g_ in zip(actor_params, actor_grads, strict=True):
+            p.grad = g_
+        state.nu_opt.step()
+        state.actor_opt.step()
+        return terms
+
+    def policies(self, state: ValueDICEState, cfg: ValueDICEConfig) -> list[MLPPolicy]:
+        return state.mlp.policies()

@@ -156,12 +156,15 @@ class AlgoEntry:
     ablation: dict[str, Any] | None = None  # {"param": name, "value": v} for ablation entries
 
     def overrides_for(self, env_id: str, tau: int) -> dict[str, Any]:
+        from ckil.algorithms.base import normalize_options
+
         out = dict(self.overrides)
-        out.update(self.env_tau_overrides.get(env_id, {}).get(str(tau), {}))
+        per_env = self.env_tau_overrides.get(env_id, {})
+        out.update(per_env.get("*", {}))  # every tau of this environment
+        out.update(per_env.get(str(tau), {}))
         if self.ablation is not None:  # the ablated value wins over any table
-            v = self.ablation["value"]
-            out[self.ablation["param"]] = tuple(v) if isinstance(v, list) else v
-        return out
+            out[self.ablation["param"]] = self.ablation["value"]
+        return normalize_options(out)
 
 
 @dataclass(frozen=True)
@@ -295,6 +298,23 @@ def _subsample(src: str, where: str, base: tuple[int, int | str], d: Any) -> tup
     return stride, offset
 
 
+def builtin_override_tables() -> dict[str, Any]:
+    """Override tables every config may name without defining them:
+
+    * ``paper_table1_h1``: the CKIL paper's Table 1 bandwidth ``h1`` per environment and
+      tau (:data:`ckil.density.bandwidth.PAPER_H1`), for entries of CKIL's ``paper`` preset
+      (``bandwidth = "paper"`` takes h1 from the options; the algorithm knows no
+      environment ids).
+    """
+    from ckil.density.bandwidth import PAPER_H1
+
+    return {
+        "paper_table1_h1": {
+            env: {str(tau): {"h1": h1} for tau, h1 in row.items()} for env, row in PAPER_H1.items()
+        }
+    }
+
+
 def _env_tau(
     src: str, where: str, e: Mapping[str, Any], tables: Mapping[str, Any]
 ) -> dict[str, Any]:
@@ -314,9 +334,10 @@ def _env_tau(
         env_id = _resolve_env(src, f"{where} key", env_key)
         out[env_id] = {}
         for tau_key, opts in _table(src, f"{where}.{env_key}", per_tau).items():
-            if not (tau_key.isascii() and tau_key.isdigit()):
-                raise _err(src, f"{where}.{env_key}", f"keys must be taus, got {tau_key!r}")
-            out[env_id][str(int(tau_key))] = _table(src, f"{where}.{env_key}.{tau_key}", opts)
+            if not ((tau_key.isascii() and tau_key.isdigit()) or tau_key == "*"):
+                raise _err(src, f"{where}.{env_key}", f"keys must be taus or '*', got {tau_key!r}")
+            key = tau_key if tau_key == "*" else str(int(tau_key))
+            out[env_id][key] = _table(src, f"{where}.{env_key}.{tau_key}", opts)
     return out
 
 
@@ -390,7 +411,10 @@ def parse_config(raw: Mapping[str, Any], source: str = "config") -> SweepConfig:
     save_policies = raw.get("save_policies", True)
     if not isinstance(save_policies, bool):
         raise _err(src, "save_policies", f"must be true or false, got {save_policies!r}")
-    tables = _table(src, "override_tables", raw.get("override_tables", {}))
+    tables = {
+        **builtin_override_tables(),
+        **_table(src, "override_tables", raw.get("override_tables", {})),
+    }
     description = raw.get("description", "")
     if not isinstance(description, str):
         raise _err(src, "description", f"must be a string, got {description!r}")
@@ -589,7 +613,7 @@ def resolve_entries(exp: Experiment, notices: list[tuple[str, str]]) -> list[Alg
         base = a.get("label") or (f"{a['algo']}[{a['preset']}]" if a.get("preset") else a["algo"])
         out = []
         for v in a["values"]:
-            value = tuple(v) if isinstance(v, list) else v
+            value = v  # lists become tuples in AlgoEntry.overrides_for
             out.append(
                 AlgoEntry(
                     algo=a["algo"],

@@ -146,7 +146,12 @@ def _torch_threads() -> int:
 def _train_and_evaluate(
     spec: RunSpec, row: dict[str, Any], pool: Any, cache: str | None, save_policy: bool
 ) -> bytes | None:
-    from ckil.algorithms.base import config_to_dict, get_learner_class, make_learner
+    from ckil.algorithms.base import (
+        config_to_dict,
+        get_learner_class,
+        make_learner,
+        normalize_options,
+    )
     from ckil.bench.metrics import RunContext, compute_metrics
     from ckil.bench.pools import draw_episodes, get_pool
     from ckil.data import to_transitions
@@ -166,7 +171,7 @@ def _train_and_evaluate(
     fields = {f.name for f in dataclasses.fields(get_learner_class(spec.algo).Config)}
     if "seed" in fields and "seed" not in overrides:
         overrides["seed"] = spec.train_seed
-    overrides = {k: (tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()}
+    overrides = normalize_options(overrides)
     learner = make_learner(spec.algo, preset=spec.preset, **overrides)
     fit = learner.fit(trans)
     row["algo_config"] = config_to_dict(learner.config)
