@@ -41,9 +41,7 @@ def scaled_options(name: str, scale: float) -> dict[str, Any]:
     from ckil.algorithms import make_learner
 
     cfg = make_learner(name).config
-    return {
-        f: max(10, int(round(getattr(cfg, f) * scale))) for f in STEP_FIELDS if hasattr(cfg, f)
-    }
+    return {f: max(10, round(getattr(cfg, f) * scale)) for f in STEP_FIELDS if hasattr(cfg, f)}
 
 
 def time_method(name: str, data: list[Any], scale: float) -> dict[str, float]:
@@ -181,8 +179,7 @@ def main() -> None:
             )
         s = summary[name]
         print(
-            f"| {name} | all | {s['sequential_s']:.1f} | {s['batched_s']:.1f} | "
-            f"{s['ratio']:.3f} |"
+            f"| {name} | all | {s['sequential_s']:.1f} | {s['batched_s']:.1f} | {s['ratio']:.3f} |"
         )
     o = overhead
     print()

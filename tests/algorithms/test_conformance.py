@@ -182,11 +182,6 @@ def test_every_declared_bound_and_choice_is_enforced(name):
     assert checked >= 2
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="Learner.fit reassigns self.config to a validated copy (base.py); the training-engine "
-    "issue (11) makes fit leave it alone: remove this mark then",
-)
 def test_fit_does_not_reassign_the_config(tiny):
     learner = make_learner("bc", **small_overrides("bc"))
     cfg = learner.config
@@ -329,7 +324,7 @@ def test_tabular_learns_mountaincar(name):
 
     data = collect("MountainCar-v0", "heuristic", 10, seed=0, epsilon=0.05)
     assert all(ep.terminated for ep in data)
-    pol = make_learner(name).fit(data).policy
+    pol = make_learner(name, grid="mountaincar").fit(data).policy
     assert evaluate(pol, "MountainCar-v0", 10).mean > MOUNTAINCAR_PASS
     untrained = TabularPolicy(np.full_like(pol.table, 1 / 3), pol.discretizer)
     assert evaluate(untrained, "MountainCar-v0", 10).mean <= MOUNTAINCAR_PASS
