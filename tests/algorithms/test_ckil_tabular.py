@@ -59,7 +59,9 @@ def test_one_step_from_uniform_matches_the_closed_form(weighting):
 
     pool = collect("MountainCar-v0", "heuristic", 1, seed=0, epsilon=0.05)
     lr = 1e4 if weighting == "mean" else 0.5  # mean's w is ~1e-5: a visible step needs a big lr
-    fit = make_learner("ckil_tabular", loss_weighting=weighting, steps=1, lr=lr).fit(pool)
+    fit = make_learner(
+        "ckil_tabular", grid="mountaincar", loss_weighting=weighting, steps=1, lr=lr
+    ).fit(pool)
     q = to_transitions(pool).quadruples()
     g = mountaincar_grid(15)
     est = CountingEstimator(g.n_states, 3).fit(

@@ -140,7 +140,10 @@ def test_log_points_stages_and_callbacks():
 
 
 def test_divergence_is_caught_at_the_next_log_point():
-    with pytest.raises(DivergenceError, match="diverged at update 8: term 'loss' became nan"):
+    with pytest.raises(DivergenceError, match="diverged at update 4: term 'loss' became nan"):
+        _toy_runs(ToyConfig(steps=10, nan_at=3), log_every=4)
+    # a bounded term that became non-finite is reported as beyond its limit
+    with pytest.raises(DivergenceError, match=r"diverged at update 8: term 'w' reached nan"):
         _toy_runs(ToyConfig(steps=10, nan_at=6), log_every=4)
 
 

@@ -304,6 +304,8 @@ class Learner(Generic[C, S]):
     presets: ClassVar[Mapping[str, Mapping[str, Any]]] = {}
     #: whether :meth:`fit_many` may train several runs in one batched model
     batchable: ClassVar[bool] = False
+    #: how divergence errors name the bounded terms of :meth:`limits`
+    labels: ClassVar[Mapping[str, str]] = {}
 
     def __init__(self, config: C | Mapping[str, Any] | None = None, **overrides: Any) -> None:
         self.config: C = build_config(self.Config, config, overrides, self.name)
@@ -338,6 +340,7 @@ class Learner(Generic[C, S]):
             getattr(state, "data"),  # noqa: B009
             int(getattr(cfg, "batch_size")),  # noqa: B009
             self.limits(cfg),
+            self.labels,
         )
 
     def limits(self, cfg: C) -> dict[str, float]:

@@ -162,6 +162,10 @@ class EDM(Learner[EDMConfig, EDMState]):
     Config = EDMConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": {"normalize_obs": False}}
     batchable = True
+    labels: ClassVar[dict[str, str]] = {
+        "energy_max": "energy max|logsumexp f|",
+        "sgld_x_max": "SGLD samples max|x|",
+    }
 
     def init_state(self, data: Sequence[Transitions], cfg: EDMConfig, runs: Runs) -> EDMState:
         mlp = MLPRuns.build(data, cfg, runs)

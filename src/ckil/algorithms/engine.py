@@ -371,7 +371,8 @@ class Stage(Generic[S]):
     ``update`` returns its loss terms as ``(R,)`` tensors (detached or not; they are read
     only at log points). ``limits`` maps a term name to the largest ``|value|`` it may
     reach before training stops with a divergence error (for terms that can run away while
-    staying finite, such as a critic's Q-values).
+    staying finite, such as a critic's Q-values); ``labels`` names such a term in the error
+    (e.g. ``"critic max|Q|"`` for ``q_max``).
     """
 
     name: str
@@ -380,6 +381,7 @@ class Stage(Generic[S]):
     data: RunData | None = None
     batch_size: int = 0
     limits: Mapping[str, float] = field(default_factory=dict)
+    labels: Mapping[str, str] = field(default_factory=dict)
 
 
 def run_stage(
@@ -427,18 +429,22 @@ def _read_terms(
     r = len(runs)
     values = torch.stack([terms[k].detach().reshape(r).double() for k in names], dim=1).numpy()
     where = (lambda i: f" (run {i}, seed {runs.seeds[i]})") if r > 1 else (lambda i: "")
+    # Bounded terms first: a run that has blown up names the quantity that ran away (a
+    # non-finite bounded term counts as beyond its limit), then every other term.
+    order = sorted(range(len(names)), key=lambda j: names[j] not in stage.limits)
     for i in range(r):
-        for j, k in enumerate(names):
-            v = float(values[i, j])
+        for j in order:
+            k, v = names[j], float(values[i, j])
+            limit = stage.limits.get(k)
+            if limit is not None and not abs(v) <= limit:
+                label = stage.labels.get(k, k)
+                raise DivergenceError(
+                    f"{algo}: training diverged at update {t}{where(i)}: term '{label}' reached "
+                    f"{v:.4g} (limit {limit:g}); lower the learning rate or check the data"
+                )
             if not math.isfinite(v):
                 raise DivergenceError(
                     f"{algo}: training diverged at update {t}{where(i)}: term '{k}' became {v}"
-                )
-            limit = stage.limits.get(k)
-            if limit is not None and abs(v) > limit:
-                raise DivergenceError(
-                    f"{algo}: training diverged at update {t}{where(i)}: term '{k}' reached "
-                    f"{v:.4g} (limit {limit:g}); lower the learning rate or check the data"
                 )
     return [{k: float(values[i, j]) for j, k in enumerate(names)} for i in range(r)]
 

@@ -144,6 +144,7 @@ class IQLearn(Learner[IQLearnConfig, IQLearnState]):
     Config = IQLearnConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": {"normalize_obs": False}}
     batchable = True
+    labels: ClassVar[dict[str, str]] = {"q_max": "critic max|Q|"}
 
     def init_state(
         self, data: Sequence[Transitions], cfg: IQLearnConfig, runs: Runs

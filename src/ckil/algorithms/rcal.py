@@ -120,6 +120,7 @@ class RCAL(Learner[RCALConfig, RCALState]):
     Config = RCALConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {"paper": {"normalize_obs": False}}
     batchable = True
+    labels: ClassVar[dict[str, str]] = {"logits_max": "logits max|f|"}
 
     def init_state(self, data: Sequence[Transitions], cfg: RCALConfig, runs: Runs) -> RCALState:
         mlp = MLPRuns.build(data, cfg, runs)

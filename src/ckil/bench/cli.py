@@ -32,6 +32,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             cache=args.cache_dir,
             retry_failed=args.retry_failed,
             progress=not args.no_progress,
+            group=not args.no_batch,
         )
     except KeyboardInterrupt:
         print(
@@ -115,6 +116,12 @@ def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
             help="expert pool cache (default $CKIL_CACHE_DIR or ~/.cache/ckil)",
         )
         b.add_argument("--retry-failed", action="store_true", help="rerun runs recorded as failed")
+        b.add_argument(
+            "--no-batch",
+            action="store_true",
+            help="train every run alone (default: the repeats of a cell in one batched model; "
+            "the same numbers up to float rounding)",
+        )
 
     with subcommand(
         subparsers,

@@ -32,16 +32,19 @@ import socket
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ckil.algorithms.base import FitResult, Learner, config_to_dict
 from ckil.bench.config import RunSpec, SweepConfig, expand_runs, stable_hash
 from ckil.bench.store import ResultsStore
+from ckil.data.transitions import Transitions
 from ckil.errors import CkilError
 
-__all__ = ["execute_run", "run_sweep", "versions", "worker_threads"]
+__all__ = ["execute_group", "execute_run", "group_runs", "run_sweep", "versions", "worker_threads"]
 
 logger = logging.getLogger("ckil.bench")
 
@@ -91,16 +94,9 @@ def _init_worker(threads: int) -> None:
 
 
 # ------------------------------------------------------------------------- one run
-def execute_run(
-    spec: RunSpec,
-    *,
-    pool: Any = None,
-    cache: str | None = None,
-    save_policy: bool = True,
-) -> tuple[dict[str, Any], bytes | None]:
-    """Train and evaluate one run; return its results row (without ``policy_path``) and the
-    policy file's bytes. Errors become a ``failed`` row instead of an exception."""
-    row: dict[str, Any] = {
+def _run_row(spec: RunSpec) -> dict[str, Any]:
+    """The fields of a run's row that are known before it runs."""
+    return {
         "type": "run",
         "run_id": spec.run_id,
         "config_hash": spec.config_hash,
@@ -123,18 +119,102 @@ def execute_run(
         "pid": os.getpid(),
         "torch_threads": _torch_threads(),
     }
+
+
+def _failed(row: dict[str, Any], err: BaseException) -> None:
+    msg = str(err).splitlines()[0] if str(err) else ""
+    row["status"] = "failed"
+    row["error"] = f"{type(err).__name__}: {msg}"
+
+
+_RUN_ERRORS = (CkilError, ValueError, RuntimeError, FloatingPointError)
+
+
+def execute_run(
+    spec: RunSpec,
+    *,
+    pool: Any = None,
+    cache: str | None = None,
+    save_policy: bool = True,
+) -> tuple[dict[str, Any], bytes | None]:
+    """Train and evaluate one run; return its results row (without ``policy_path``) and the
+    policy file's bytes. Errors become a ``failed`` row instead of an exception."""
+    row = _run_row(spec)
     blob = None
     t0 = time.perf_counter()
     try:
-        blob = _train_and_evaluate(spec, row, pool, cache, save_policy)
+        prep = _prepare(spec, row, pool, cache)
+        fit = prep.learner.fit(prep.trans)
+        blob = _evaluate_and_save(spec, row, prep, fit, save_policy)
         row["status"] = "ok"
-    except (CkilError, ValueError, RuntimeError, FloatingPointError) as err:
-        msg = str(err).splitlines()[0] if str(err) else ""
-        row["status"] = "failed"
-        row["error"] = f"{type(err).__name__}: {msg}"
+    except _RUN_ERRORS as err:
+        _failed(row, err)
     row["run_wall_s"] = time.perf_counter() - t0
     row["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     return row, blob
+
+
+def execute_group(
+    specs: list[RunSpec],
+    *,
+    pool: Any = None,
+    cache: str | None = None,
+    save_policy: bool = True,
+) -> list[tuple[dict[str, Any], bytes | None]]:
+    """Train the runs of one cell (the same config but the repeat: see :func:`group_runs`)
+    in one batched model (``Learner.fit_many``), then evaluate each; one row per run, as
+    :func:`execute_run` would give, in the order of ``specs``. A run whose training data or
+    config fails, or a batched training that raises, falls back to running every run of the
+    group alone, so that each failure is recorded against its own run."""
+    if len(specs) == 1:
+        return [execute_run(specs[0], pool=pool, cache=cache, save_policy=save_policy)]
+    t0 = time.perf_counter()
+    rows = [_run_row(s) for s in specs]
+    try:
+        prepared = [_prepare(s, r, pool, cache) for s, r in zip(specs, rows, strict=True)]
+        learners = [pr.learner for pr in prepared]
+        configs = {stable_hash({**config_to_dict(lrn.config), "seed": 0}) for lrn in learners}
+        if not learners[0].batchable or len(configs) != 1:
+            raise _Ungroupable()
+        fits = learners[0].fit_many(
+            [pr.trans for pr in prepared],
+            [int(getattr(lrn.config, "seed", 0)) for lrn in learners],
+        )
+    except (_Ungroupable, *_RUN_ERRORS):
+        return [execute_run(s, pool=pool, cache=cache, save_policy=save_policy) for s in specs]
+    train_share = (time.perf_counter() - t0) / len(specs)
+    out = []
+    for spec, row, prep, fit in zip(specs, rows, prepared, fits, strict=True):
+        t1 = time.perf_counter()
+        blob = None
+        try:
+            blob = _evaluate_and_save(spec, row, prep, fit, save_policy)
+            row["status"] = "ok"
+        except _RUN_ERRORS as err:
+            _failed(row, err)
+        row["batched_runs"] = len(specs)
+        row["run_wall_s"] = train_share + time.perf_counter() - t1
+        row["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        out.append((row, blob))
+    return out
+
+
+class _Ungroupable(Exception):
+    """The runs of a group cannot share one batched model."""
+
+
+def group_runs(specs: list[RunSpec], group: bool = True) -> list[list[RunSpec]]:
+    """The repeats of each cell together (runs whose specs differ only in the repeat and the
+    seeds it implies), in the order of their first run; ``group=False``: one run each."""
+    if not group:
+        return [[s] for s in specs]
+    cells: dict[str, list[RunSpec]] = {}
+    for s in specs:
+        d = s.to_dict()
+        for k in ("run_id", "repeat", "data_seed", "train_seed"):
+            d.pop(k)
+        cells.setdefault(stable_hash(d), []).append(s)
+    return list(cells.values())
 
 
 def _torch_threads() -> int:
@@ -143,19 +223,21 @@ def _torch_threads() -> int:
     return int(torch.get_num_threads())
 
 
-def _train_and_evaluate(
-    spec: RunSpec, row: dict[str, Any], pool: Any, cache: str | None, save_policy: bool
-) -> bytes | None:
-    from ckil.algorithms.base import (
-        config_to_dict,
-        get_learner_class,
-        make_learner,
-        normalize_options,
-    )
-    from ckil.bench.metrics import RunContext, compute_metrics
+@dataclass
+class _Prepared:
+    """A run's training data, its learner, and where the data came from."""
+
+    trans: Transitions
+    learner: Learner[Any, Any]
+    pool: Any
+    episodes: list[int]
+
+
+def _prepare(spec: RunSpec, row: dict[str, Any], pool: Any, cache: str | None) -> _Prepared:
+    """Draw the run's data (recording it in ``row``) and build its learner."""
+    from ckil.algorithms.base import get_learner_class, make_learner, normalize_options
     from ckil.bench.pools import draw_episodes, get_pool
     from ckil.data import to_transitions
-    from ckil.evaluation import evaluate
 
     p = spec.pool
     if pool is None:
@@ -172,8 +254,17 @@ def _train_and_evaluate(
     if "seed" in fields and "seed" not in overrides:
         overrides["seed"] = spec.train_seed
     overrides = normalize_options(overrides)
-    learner = make_learner(spec.algo, preset=spec.preset, **overrides)
-    fit = learner.fit(trans)
+    return _Prepared(trans, make_learner(spec.algo, preset=spec.preset, **overrides), pool, idx)
+
+
+def _evaluate_and_save(
+    spec: RunSpec, row: dict[str, Any], prep: _Prepared, fit: FitResult, save_policy: bool
+) -> bytes | None:
+    """Record the fit in ``row``, evaluate its policy, and return the policy file's bytes."""
+    from ckil.bench.metrics import RunContext, compute_metrics
+    from ckil.evaluation import evaluate
+
+    p, learner, trans, pool, idx = spec.pool, prep.learner, prep.trans, prep.pool, prep.episodes
     row["algo_config"] = config_to_dict(learner.config)
     row["train_wall_s"] = fit.wall_time_s
     last = fit.log.last()
@@ -256,10 +347,10 @@ def reference_row(ref: dict[str, Any], pool: Any) -> dict[str, Any]:
 
 # -------------------------------------------------------------------------- sweeps
 def _ray_task(
-    spec: RunSpec, pool: Any, save_policy: bool
-) -> tuple[dict[str, Any], bytes | None]:  # pragma: no cover - runs inside Ray
+    specs: list[RunSpec], pool: Any, save_policy: bool
+) -> list[tuple[dict[str, Any], bytes | None]]:  # pragma: no cover - runs inside Ray
     _init_worker(1)
-    return execute_run(spec, pool=pool, save_policy=save_policy)
+    return execute_group(specs, pool=pool, save_policy=save_policy)
 
 
 def run_sweep(
@@ -272,8 +363,13 @@ def run_sweep(
     cache: str | None = None,
     retry_failed: bool = False,
     progress: bool = True,
+    group: bool = True,
 ) -> dict[str, Any]:
     """Run every unfinished run of ``cfg``, appending rows to ``results`` as they finish.
+
+    With ``group`` (the default) the unfinished repeats of each cell are one task that trains
+    them in one batched model (:func:`execute_group`); rows stay one per run and the numbers
+    equal those of ungrouped runs up to float rounding.
 
     Notices, pool sources and failed runs are logged to ``logging.getLogger("ckil.bench")``;
     progress is a progress bar (``progress=False`` hides it).
@@ -292,6 +388,7 @@ def run_sweep(
             cache=cache,
             retry_failed=retry_failed,
             progress=progress,
+            group=group,
         )
     finally:
         store.close()
@@ -307,6 +404,7 @@ def _run_sweep(
     cache: str | None,
     retry_failed: bool,
     progress: bool,
+    group: bool,
 ) -> dict[str, Any]:
     from ckil.bench.pools import get_pool, pool_source
     from ckil.progress import progress_bar
@@ -374,26 +472,28 @@ def _run_sweep(
             )
         bar.update(1)
 
+    groups = group_runs(todo, group)
     runner = "ray" if use_ray else ("inline" if workers == 1 else "processes")
     threads = 1 if use_ray else worker_threads(workers)
     try:
         if not todo:
             pass
         elif use_ray:
-            _run_ray(cfg, todo, pools, workers, ray_address, finish)
+            _run_ray(cfg, groups, pools, workers, ray_address, finish)
         elif workers == 1:
             import torch
 
             old = torch.get_num_threads()
             torch.set_num_threads(threads)
             try:
-                for spec in todo:
-                    pool = pools[stable_hash([spec.env_id, spec.pool])]
-                    finish(*execute_run(spec, pool=pool, save_policy=cfg.save_policies))
+                for specs in groups:
+                    pool = pools[stable_hash([specs[0].env_id, specs[0].pool])]
+                    for row, blob in execute_group(specs, pool=pool, save_policy=cfg.save_policies):
+                        finish(row, blob)
             finally:
                 torch.set_num_threads(old)
         else:
-            _run_processes(cfg, todo, workers, threads, cache, finish)
+            _run_processes(cfg, groups, workers, threads, cache, finish)
     except KeyboardInterrupt:
         interrupted = True
         raise
@@ -409,6 +509,7 @@ def _run_sweep(
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(t_start)),
                 "wall_s": wall,
                 "runner": runner,
+                "grouped": group,
                 "workers": workers,
                 "torch_threads_per_worker": threads,
                 "ray_address": ray_address,
@@ -427,6 +528,7 @@ def _run_sweep(
         "runs_failed": n_failed,
         "wall_s": time.time() - t_start,
         "runner": runner,
+        "grouped": group,
         "workers": workers,
         "threads": threads,
         "results": str(store.path),
@@ -436,7 +538,7 @@ def _run_sweep(
 
 def _run_processes(
     cfg: SweepConfig,
-    todo: list[RunSpec],
+    groups: list[list[RunSpec]],
     workers: int,
     threads: int,
     cache: str | None,
@@ -451,13 +553,14 @@ def _run_processes(
     )
     try:
         futs = {
-            ex.submit(execute_run, spec, cache=cache, save_policy=cfg.save_policies)
-            for spec in todo
+            ex.submit(execute_group, specs, cache=cache, save_policy=cfg.save_policies)
+            for specs in groups
         }
         while futs:
             done, futs = wait(futs, return_when=FIRST_COMPLETED)
             for f in done:
-                finish(*f.result())
+                for row, blob in f.result():
+                    finish(row, blob)
     except BaseException:
         ex.shutdown(wait=False, cancel_futures=True)
         raise
@@ -466,7 +569,7 @@ def _run_processes(
 
 def _run_ray(
     cfg: SweepConfig,
-    todo: list[RunSpec],
+    groups: list[list[RunSpec]],
     pools: dict[str, Any],
     workers: int,
     address: str | None,
@@ -487,13 +590,16 @@ def _run_ray(
         task = ray.remote(num_cpus=1)(_ray_task)
         refs = {k: ray.put(v) for k, v in pools.items()}
         pending = [
-            task.remote(spec, refs[stable_hash([spec.env_id, spec.pool])], cfg.save_policies)
-            for spec in todo
+            task.remote(
+                specs, refs[stable_hash([specs[0].env_id, specs[0].pool])], cfg.save_policies
+            )
+            for specs in groups
         ]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                finish(*ray.get(ref))
+                for row, blob in ray.get(ref):
+                    finish(row, blob)
     except BaseException:
         for ref in locals().get("pending", []):
             ray.cancel(ref, force=True)
