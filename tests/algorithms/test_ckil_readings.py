@@ -9,6 +9,7 @@ import pytest
 from ckil.algorithms import make_learner
 from ckil.algorithms.ckil import CKIL, select_bandwidth_scale, validation_split
 from ckil.data import Dataset, Episode, to_transitions
+from ckil.density.bandwidth import paper_h1
 from ckil.density.ckde import ConditionalKDE, default_h3
 from ckil.errors import ConfigError
 from ckil.experts import collect
@@ -66,7 +67,8 @@ def test_literal_readings_on_cartpole_pi_star(cartpole):
     unnormalised reading puts it near 1; the sd reading squares Table 1's h1."""
     out = {}
     for preset in ("paper", "paper_unnormalized", "paper_sd", "paper_sd_unnormalized"):
-        fit = make_learner("ckil", preset=preset, mode="exact", steps=1).fit(cartpole)
+        h1 = paper_h1("CartPole-v1", 1)  # Table 1: the benchmark profiles pass it in
+        fit = make_learner("ckil", preset=preset, mode="exact", steps=1, h1=h1).fit(cartpole)
         out[preset] = fit.log.info
     assert out["paper"]["pi_star"]["median"] < 0.5
     assert out["paper_unnormalized"]["pi_star"]["median"] > 0.9
