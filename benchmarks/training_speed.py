@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from typing import Any
 
@@ -131,13 +132,13 @@ def main() -> None:
         first_data = first_data or data[0]
         for name in algos:
             results.setdefault(name, {})[env] = time_method(name, data, args.steps_scale)
-            if not args.json:
-                x = results[name][env]
-                print(
-                    f"{env} {name}: sequential {x['sequential_s']:.1f}s, batched "
-                    f"{x['batched_s']:.1f}s, ratio {x['ratio']:.3f}",
-                    flush=True,
-                )
+            x = results[name][env]
+            print(  # progress, on stderr so that --json stays one object on stdout
+                f"{env} {name}: sequential {x['sequential_s']:.1f}s, batched "
+                f"{x['batched_s']:.1f}s, ratio {x['ratio']:.3f}",
+                file=sys.stderr,
+                flush=True,
+            )
     assert first_data is not None
     overhead = engine_overhead(first_data, args.overhead_steps)
     load_after = os.getloadavg()
