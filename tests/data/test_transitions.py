@@ -125,5 +125,5 @@ def test_subsample_is_to_transitions_with_the_same_arguments(toy_dataset):
     c = subsample(toy_dataset, 2, offset=1)
     np.testing.assert_array_equal(c.timestep, to_transitions(toy_dataset, 2, offset=1).timestep)
     assert not np.array_equal(c.timestep, subsample(toy_dataset, 2).timestep)
-    with pytest.raises(DataError, match="offset='random' needs a seed"):
+    with pytest.raises(DataError, match=r"^offset='random' needs a seed$"):
         subsample(toy_dataset, 2, offset="random")

@@ -183,6 +183,15 @@ def test_cv_documented_defaults_and_determinism():
     assert d2["mean_loglik"] != d0["mean_loglik"]  # another seed, another split
 
 
+def test_cv_default_caps_on_held_out_and_search_sizes():
+    """At most 2000 held-out tuples and a search on at most 5000 training tuples (1-D, cheap)."""
+    n = 10_010
+    s, a, s2, a2 = _clusters(n, 0.3, 0)
+    _, d = select_bandwidth_cv(s, a, s2, a2, n_actions=1, factors=(1.0,))  # one grid point
+    assert (d["n_test"], d["n_train"]) == (2000, 5000)
+    assert d["rescale"] == pytest.approx(((n - 2000) / 5000) ** (-2 / 5), rel=1e-12)
+
+
 def test_cv_smallest_sizes():
     s, a, s2, a2 = _clusters(10, 0.3, 0)
     _, d = select_bandwidth_cv(s, a, s2, a2, n_actions=1, holdout=0.1)
