@@ -10,7 +10,7 @@ export CKIL_NO_PROGRESS=1 OMP_NUM_THREADS=1
 mutmut run --max-children 1 >/dev/null 2>&1 || true
 mutmut results --all true > mutants/results.txt 2>&1 || mutmut results > mutants/results.txt
 python - <<'PY'
-import collections, re
+import collections
 rows = [l.split(":") for l in open("mutants/results.txt") if ": " in l]
 c = collections.Counter(r[-1].strip() for r in rows)
 killed = c.get("killed", 0) + c.get("timeout", 0)
