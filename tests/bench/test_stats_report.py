@@ -299,3 +299,20 @@ def test_explain_paper_covers_table2_rows():
     assert t2.max_abs == pytest.approx(7.0) and t2.taus == (1, 3, 7, 10, 15)
     assert by[(env, "CKIL (start shift, Table 2)")].config is None
     assert by[(env, "IQ-Learn")].max_abs == pytest.approx(250.0)  # Figure 1 at tau = 3, 10
+
+
+def test_explain_ranks_candidates_on_the_tau_they_share():
+    """A configuration run at fewer τ is not favoured for having fewer chances to differ."""
+    env = "Acrobot-v1"
+    p = paper.FIGURE1[env]["BC"]
+    rows = [
+        run(env, 1, "a", 0, p[1] + 1.0, algo="bc"),
+        run(env, 3, "a", 0, p[3] + 50.0, algo="bc"),
+        run(env, 1, "b", 0, p[1] + 10.0, algo="bc"),  # only τ = 1
+    ]
+    closest, every = sr.explain_paper(sr.run_scores(rows))
+    bc = next(r for r in closest if (r.env_id, r.method) == (env, "BC"))
+    assert "`a`" in bc.config and bc.common_taus == (1,) and bc.common_max_abs == 1.0
+    assert bc.max_abs == 50.0 and bc.taus == (1, 3)
+    b = next(r for r in every if r.config and "`b`" in r.config)
+    assert b.common_max_abs == 10.0

@@ -822,10 +822,13 @@ class ExplainRow:
     config: str | None  # None: no configuration of ours runs this method
     taus: tuple[int, ...]
     differences: tuple[float, ...]  # ours − paper at each τ in ``taus``
-    max_abs: float
+    max_abs: float  # over ``taus``
     min_repeats: int
     min_episodes: int
     candidates: int
+    # the ranking: max |ours − paper| over the τ that every candidate of this paper row has
+    common_taus: tuple[int, ...] = ()
+    common_max_abs: float = math.nan
 
     @property
     def complete(self) -> bool:
@@ -876,8 +879,10 @@ def explain_paper(
     runs: Sequence[RunScore], experts: Sequence[str] = ("zoo",)
 ) -> tuple[list[ExplainRow], list[ExplainRow]]:
     """(closest, all): for every (environment, method) row of the paper's Figure 1 and
-    Table 2, the configuration of ours with the smallest max |ours − paper| over the τ both
-    have (ties: more τ compared), and every candidate sorted the same way. Only runs on data of the
+    Table 2, the configuration of ours with the smallest max |ours − paper|, and every
+    candidate sorted the same way. Candidates are ranked on the τ that all of them share with
+    the paper (a configuration run at fewer τ is not favoured for having fewer chances to
+    differ); ties go to the smaller max over each one's own τ, then to more repeats. Only runs on data of the
     given pool ``experts`` are candidates (the paper's data came from RL-Zoo agents,
     ckil's ``zoo`` experts)."""
     curves = _config_curves(runs, experts)
@@ -905,7 +910,21 @@ def explain_paper(
                     0,
                 )
             )
-        cands.sort(key=lambda r: (r.max_abs, -len(r.taus), r.config or ""))
+        common = sorted(set.intersection(*(set(r.taus) for r in cands))) if cands else []
+        if not common:  # candidates on disjoint τ: each is measured on its own τ
+            cands = [dataclasses.replace(r, common_max_abs=r.max_abs) for r in cands]
+        else:
+            cands = [
+                dataclasses.replace(
+                    r,
+                    common_taus=tuple(common),
+                    common_max_abs=max(
+                        abs(d) for t, d in zip(r.taus, r.differences) if t in common
+                    ),
+                )
+                for r in cands
+            ]
+        cands.sort(key=lambda r: (r.common_max_abs, r.max_abs, -r.min_repeats, r.config or ""))
         n = len(cands)
         cands = [dataclasses.replace(r, candidates=n) for r in cands]
         every += cands
@@ -932,18 +951,20 @@ def explain_section(
         "training budget; for CKIL, the reading) whose mean return over repeats is closest, "
         "measured as the largest |ours − paper| over the τ both have. The paper's Figure 1 "
         "values are read off its plots (±10 CartPole and LunarLander, ±5 Acrobot), so "
-        "distances below that are a match; Table 2 is printed. Configurations compared with fewer τ are easier to match; the τ "
-        f"column says which were compared. Results searched: {', '.join(sources)}; only runs "
+        "distances below that are a match; Table 2 is printed. A configuration run at fewer τ has fewer "
+        "chances to differ, so the candidates of a paper row are ranked on the τ they all "
+        'have ("ranked on τ"); the max over each one\'s own τ is beside it. '
+        f"Results searched: {', '.join(sources)}; only runs "
         f"on data of the {', '.join(f'`{e}`' for e in experts)} expert pools (the paper's "
         "RL-Zoo experts) are candidates.",
         "",
-        "| paper row | our closest configuration | τ compared | ours − paper at each τ | max \\|difference\\| | repeats | status | candidates |",
-        "|---|---|---|---|---|---|---|---|",
+        "| paper row | our closest configuration | ranked on τ | max \\|difference\\| there | its τ | ours − paper at each of its τ | max \\|difference\\| over its τ | repeats | status | candidates |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in closest:
         if r.config is None:
             md.append(
-                f"| {r.method} · {r.env_id} | none: this method has no result of ours | - | - | - | - | not run | 0 |"
+                f"| {r.method} · {r.env_id} | none: this method has no result of ours | - | - | - | - | - | - | not run | 0 |"
             )
             continue
         md.append(_explain_line(r))
@@ -951,8 +972,8 @@ def explain_section(
         "",
         "<details><summary>Every candidate configuration, closest first</summary>",
         "",
-        "| paper row | configuration | τ compared | ours − paper at each τ | max \\|difference\\| | repeats | status | candidates |",
-        "|---|---|---|---|---|---|---|---|",
+        "| paper row | configuration | ranked on τ | max \\|difference\\| there | its τ | ours − paper at each of its τ | max \\|difference\\| over its τ | repeats | status | candidates |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *[_explain_line(r) for r in every],
         "",
         "</details>",
@@ -964,7 +985,9 @@ def explain_section(
 def _explain_line(r: ExplainRow) -> str:
     status = _status(r.min_repeats, r.min_episodes)
     diffs = ", ".join(f"{d:+.0f}" for d in r.differences)
+    ranked = ", ".join(map(str, r.common_taus or r.taus))
     return (
-        f"| {r.method} · {r.env_id} | {r.config} | {', '.join(map(str, r.taus))} | {diffs} | "
-        f"{r.max_abs:.0f} | {r.min_repeats} | {status} | {r.candidates} |"
+        f"| {r.method} · {r.env_id} | {r.config} | {ranked} | {r.common_max_abs:.0f} | "
+        f"{', '.join(map(str, r.taus))} | {diffs} | {r.max_abs:.0f} | {r.min_repeats} | "
+        f"{status} | {r.candidates} |"
     )
