@@ -366,3 +366,49 @@ def test_the_state_after_a_terminal_step_is_never_used(name, tiny, probe):
     np.testing.assert_array_equal(probs(True, True), probs(True, False))
     if name in BOOTSTRAPS:  # the control: the same move after a time-limit end does matter
         assert not np.array_equal(probs(False, True), probs(False, False))
+
+
+# ---------------------------------------------------------------------------- one update
+def _trainables(state: object) -> list:
+    """Every parameter and gradient-tracked tensor the state holds (one level deep)."""
+    import torch
+
+    out = []
+    for v in vars(state).values():
+        if callable(getattr(v, "parameters", None)) and not isinstance(v, torch.optim.Optimizer):
+            out += [p for p in v.parameters() if isinstance(p, torch.Tensor)]
+        elif isinstance(v, torch.Tensor) and v.requires_grad:
+            out.append(v)
+    return out
+
+
+@pytest.mark.parametrize("name", ALGOS)
+def test_one_update_can_be_called_alone(name, tiny):
+    """The update contract (docs/adding_an_algorithm.md): a state built for one run, the first
+    stage's batch, one call of update: finite (R,) loss terms, the trainable parameters move,
+    and the same seed and batch give the same terms."""
+    import torch
+
+    from ckil.algorithms.engine import Runs
+
+    learner = make_learner(name, **small_overrides(name))
+    cfg, data = learner.config, to_transitions(tiny)
+
+    def one_update():
+        runs = Runs((0,))
+        state = learner.init_state([data], cfg, runs)
+        stage = next(iter(learner.stages(state, cfg)))
+        batch = None if stage.data is None else stage.data.sample(runs.rngs, stage.batch_size)
+        before = [p.detach().clone() for p in _trainables(state)]
+        terms = stage.update(state, batch, 0)
+        return before, _trainables(state), terms
+
+    before, after, terms = one_update()
+    assert terms, "update returned no loss term"
+    for k, v in terms.items():
+        assert v.shape == (1,) and torch.isfinite(v).all(), k
+    assert before, "the state holds no trainable tensor"
+    assert any(not torch.equal(b, a) for b, a in zip(before, after)), "nothing was updated"
+    _, _, again = one_update()
+    for k in terms:
+        assert torch.equal(terms[k].detach(), again[k].detach()), k
