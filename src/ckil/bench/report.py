@@ -170,7 +170,7 @@ def _returns_plot(
     save_and_close(fig, path)
 
 
-_METRIC_LABELS = {"kl": "KL(expert ‖ learner), nats\n(mean over visited states)"}
+_METRIC_LABELS = {"kl": "KL(expert ‖ learner), nats\n(mean over held-out expert states)"}
 _METRIC_TITLES = {"kl": "empirical KL divergence (lower is better)"}
 
 
