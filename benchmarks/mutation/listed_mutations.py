@@ -26,24 +26,33 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "algorithms/ckil.py",
         "return quad.sum(), lam * plogp.sum()",
         "return quad.sum(), -lam * plogp.sum()",
-        ["tests/algorithms/test_ckil.py", "tests/density"],
+        [
+            "tests/algorithms/test_ckil.py::test_balance_loss_by_hand",
+            "tests/algorithms/test_ckil.py::test_entropy_term_pulls_towards_uniform",
+        ],
     ),
     "ckil_entropy_sign_mean": (
         "algorithms/ckil.py",
         "return quad.sum() / (quad.shape[0] * n_cond), lam * plogp.mean()",
         "return quad.sum() / (quad.shape[0] * n_cond), -lam * plogp.mean()",
-        ["tests/algorithms/test_ckil.py", "tests/density"],
+        [
+            "tests/algorithms/test_ckil.py::test_balance_loss_by_hand",
+            "tests/algorithms/test_ckil.py::test_entropy_term_pulls_towards_uniform",
+        ],
     ),
     "ckil_entropy_sign_normalized": (
         "algorithms/ckil.py",
         "return (w * quad).mean(), lam * plogp.mean()",
         "return (w * quad).mean(), -lam * plogp.mean()",
-        ["tests/algorithms/test_ckil.py", "tests/density"],
+        [
+            "tests/algorithms/test_ckil.py::test_balance_loss_by_hand",
+            "tests/algorithms/test_ckil.py::test_entropy_term_pulls_towards_uniform",
+        ],
     ),
     "iq_learn_no_terminal_mask": (
         "algorithms/iq_learn.py",
-        "d = torch.as_tensor(data.terminated, dtype=torch.float32)",
-        "d = torch.zeros(len(data.terminated))",
+        "y = gamma * (1.0 - terminated) * soft_value(q_next, alpha)",
+        "y = gamma * soft_value(q_next, alpha)",
         [
             CONF + "::test_the_state_after_a_terminal_step_is_never_used[iq_learn]",
             CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[iq_learn-0]",
@@ -51,14 +60,14 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "iq_learn_reward_sign": (
         "algorithms/iq_learn.py",
-        "softq_loss = -r_hat.mean()",
-        "softq_loss = r_hat.mean()",
+        "softq_loss = -r_hat.mean(dim=-1)",
+        "softq_loss = r_hat.mean(dim=-1)",
         [CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[iq_learn-0]"],
     ),
     "rcal_no_terminal_mask": (
         "algorithms/rcal.py",
-        "d = torch.as_tensor(data.terminated, dtype=torch.float32)",
-        "d = torch.zeros(len(data.terminated))",
+        "r_hat = f_a - gamma * (1.0 - terminated) * v_next",
+        "r_hat = f_a - gamma * v_next",
         [
             CONF + "::test_the_state_after_a_terminal_step_is_never_used[rcal]",
             CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[rcal-0]",
@@ -75,8 +84,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "dsfn_no_terminal_mask": (
         "algorithms/dsfn.py",
-        "done = torch.as_tensor(data.terminated, dtype=torch.float32)",
-        "done = torch.zeros(len(data.terminated))",
+        "done = torch.as_tensor(t.terminated, dtype=torch.float32)",
+        "done = torch.zeros(len(t.terminated))",
         [
             CONF + "::test_the_state_after_a_terminal_step_is_never_used[dsfn]",
             CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[dsfn-0]",
@@ -84,8 +93,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "dsfn_reward_sign": (
         "algorithms/dsfn.py",
-        "reward = (1.0 - c.gamma) * (phi_sa @",
-        "reward = -(1.0 - c.gamma) * (phi_sa @",
+        "state.td.reward = (1.0 - cfg.gamma) * (",
+        "state.td.reward = -(1.0 - cfg.gamma) * (",
         [CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[dsfn-0]"],
     ),
     "valuedice_no_absorbing_rows": (

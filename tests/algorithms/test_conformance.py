@@ -242,8 +242,10 @@ def test_config_is_json_serialisable(name):
 # states. Score: mean return over 10 evaluation episodes (seeds 10000..10009); expert -83.4,
 # uniformly random -500.
 #
-# Measured 2026-12-13 (tests commit of issue 14; load ~15 on 2 cores, 1 torch thread) with
-# the same data and evaluation:
+# Measured 2026-12-13 on the learners as they were before the training engine (issue 11)
+# rewrote them (main 8699bec; load ~15 on 2 cores, 1 torch thread), same data and evaluation;
+# after the rewrite (e9a8377) the trained cases were rerun on all seeds: all pass, and DSFN
+# seed 2 still fails (the one-update numbers were not remeasured then):
 # * after ONE update, every learner scores -500 on seeds 0, 1 and 2, except CKIL at seed 1
 #   (-425.7): all 24 (learner, seed) pairs miss the pass mark of -200;
 # * with the budgets below (seeds 0, 1, 2): bc -82.0/-87.5/-81.0, ckil -80.7/-84.7/-81.4,
