@@ -102,7 +102,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "n_term = int(data.terminated.sum())",
         "n_term = 0",
         [
-            "tests/algorithms/test_valuedice.py",
+            "tests/algorithms/test_valuedice.py::test_the_sample_set_holds_one_absorbing_row_per_terminal",
             CONF + "::test_the_state_after_a_terminal_step_is_never_used[valuedice]",
             CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[valuedice-0]",
         ],

@@ -60,3 +60,22 @@ def test_valuedice_adds_absorbing_transitions_for_true_terminals():
 def test_valuedice_divergence_is_reported(cartpole):
     with pytest.raises(DivergenceError, match="term '"):
         make_learner("valuedice", steps=50, nu_lr=1e25).fit(cartpole)
+
+
+def test_the_sample_set_holds_one_absorbing_row_per_terminal():
+    """The rows ValueDICE trains on (through the update contract's state): every expert
+    transition, then one absorbing -> absorbing row per true terminal, marked as such."""
+    from ckil.algorithms.engine import Runs
+    from ckil.data import to_transitions
+
+    ds = collect("Acrobot-v1", "heuristic", 2, seed=0)
+    tr = to_transitions(ds)
+    n_term = int(tr.terminated.sum())
+    assert n_term == 2
+    learner = make_learner("valuedice", steps=5)
+    state = learner.init_state([tr], learner.config, Runs((0,)))
+    assert state.data.sizes == (len(tr) + n_term,)
+    live = state.data.tensors["live"][0, :, 0]
+    assert live[: len(tr)].eq(1).all() and live[len(tr) :].eq(0).all()
+    live2 = state.data.tensors["live2"][0, :, 0]
+    assert int((live2 == 0).sum()) == 2 * n_term  # the terminals' s' and the absorbing rows' own
