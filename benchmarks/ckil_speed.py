@@ -12,7 +12,18 @@ and then the statistics for 10^5 CartPole-v1 transitions. It prints the ratios
 exact / BC and the absolute times against the targets (exact <= 2x BC and <= 30 s;
 10^5-transition statistics <= 60 s and <= 4 GB).
 
-    python benchmarks/ckil_speed.py [--threads 2]
+``--large`` adds (issue 12, CKIL at scale):
+
+* the statistics for 10^6 CartPole-v1 transitions (2,000 heuristic episodes of 500 steps),
+  target <= 5 minutes and <= 8 GB on 2 cores, with the neighbour-cap truncation reported;
+* a CKIL training run (the default configuration, bandwidth-scale selection included) on
+  a whole 1,000-trajectory CartPole-v1 zoo pool (500,000 transitions).
+
+The statistics parts use the fixed ``--scale`` (default 0.1, the scale of the earlier
+measurements) so that their numbers do not include the five validation fits of the
+default's scale selection; the pool training run measures the default as a user gets it.
+
+    python benchmarks/ckil_speed.py [--threads 2] [--large] [--only big_stats,huge_stats]
 """
 
 from __future__ import annotations
@@ -38,6 +49,9 @@ def _data(env: str, episodes: int):
     return ds
 
 
+SCALE = 0.1
+
+
 def part(name: str) -> dict:
     from ckil.algorithms import make_learner
     from ckil.algorithms.ckil import CKIL
@@ -45,29 +59,48 @@ def part(name: str) -> dict:
 
     if name == "big_stats":
         ds = _data("CartPole-v1", 200)
+    elif name == "huge_stats":
+        ds = _data("CartPole-v1", 2000)
+    elif name == "pool_train":
+        from ckil.experts.pools import get_pool
+
+        ds = get_pool("CartPole-v1", "zoo", 1000, 0)
     else:
         ds = _data("LunarLander-v3", 15)
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
     out: dict = {"n_steps": ds.n_steps}
-    if name in ("stats", "big_stats"):
-        learner = make_learner("ckil")
+    if name in ("stats", "big_stats", "huge_stats"):
+        learner = make_learner("ckil", bandwidth_scale=SCALE)
         assert isinstance(learner, CKIL)
         zz, _, _ = learner.standardized(to_transitions(ds).quadruples())
-        bw = learner._bandwidths(zz, len(zz))
+        bw = learner._bandwidths(zz, len(zz), SCALE)
         t_bw = time.perf_counter() - t0
-        st = (
-            learner._kde(bw)
-            .fit(zz.states, zz.actions, zz.next_states, zz.next_actions, zz.n_actions)
-            .balance_statistics(learner.config.balance_points)
+        kde = learner._kde(bw).fit(
+            zz.states, zz.actions, zz.next_states, zz.next_actions, zz.n_actions
         )
+        st = kde.balance_statistics(learner.config.balance_points)
         out.update(
             {
                 "n_tuples": len(zz),
                 "backend": st.backend,
                 "nnz": st.nnz,
                 "h1": bw["h1"],
+                "scale": SCALE,
                 "bandwidth_s": t_bw,
+                "truncation": kde.truncation_,
+            }
+        )
+    elif name == "pool_train":
+        fit = make_learner("ckil").fit(ds)
+        info = fit.log.info
+        out.update(
+            {
+                "n_tuples": info["n_tuples"],
+                "backend": info.get("backend"),
+                "h1": info["bandwidth"]["h1"],
+                "scale": info["bandwidth"]["scale"],
+                "truncation": info.get("truncation"),
             }
         )
     elif name == "exact":
@@ -91,7 +124,16 @@ def main() -> int:
     )
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--part", default=None, help=argparse.SUPPRESS)
+    p.add_argument(
+        "--scale", type=float, default=0.1, help="fixed bandwidth scale of the statistics parts"
+    )
+    p.add_argument(
+        "--large", action="store_true", help="add 10^6 transitions and a 1000-episode pool"
+    )
+    p.add_argument("--only", default=None, help="comma-separated parts to run")
     args = p.parse_args()
+    global SCALE
+    SCALE = args.scale
     os.environ["CKIL_NO_PROGRESS"] = "1"
     if args.part:
         import torch
@@ -99,13 +141,31 @@ def main() -> int:
         torch.set_num_threads(args.threads)
         print(json.dumps(part(args.part)))
         return 0
-    _data("LunarLander-v3", 15)
-    _data("CartPole-v1", 200)
+    names = ["stats", "exact", "minibatch", "bc", "big_stats"]
+    if args.large:
+        names += ["huge_stats", "pool_train"]
+    if args.only:
+        names = [n for n in args.only.split(",") if n]
+    if {"stats", "exact", "minibatch", "bc"} & set(names):
+        _data("LunarLander-v3", 15)
+    if "big_stats" in names:
+        _data("CartPole-v1", 200)
+    if "huge_stats" in names:
+        _data("CartPole-v1", 2000)
     res = {}
-    for name in ("stats", "exact", "minibatch", "bc", "big_stats"):
+    for name in names:
         env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
         r = subprocess.run(
-            [sys.executable, __file__, "--part", name, "--threads", str(args.threads)],
+            [
+                sys.executable,
+                __file__,
+                "--part",
+                name,
+                "--threads",
+                str(args.threads),
+                "--scale",
+                str(args.scale),
+            ],
             capture_output=True,
             text=True,
             env=env,
@@ -116,30 +176,42 @@ def main() -> int:
             return 1
         res[name] = json.loads(r.stdout.strip().splitlines()[-1])
         print(f"{name:10s} {json.dumps(res[name])}", flush=True)
-    ex, bc, big = res["exact"], res["bc"], res["big_stats"]
     print()
     print(
         f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; torch threads {args.threads}"
     )
-    print("| measurement | data | wall s | peak RSS MB |")
-    print("|---|---|---|---|")
-    for name, label in (
-        ("stats", "statistics A, B, C"),
-        ("exact", "CKIL exact, full training"),
-        ("minibatch", "CKIL minibatch, same steps"),
-        ("bc", "BC, 10,000 updates"),
-        ("big_stats", "statistics, 10^5 transitions"),
-    ):
+    print("| measurement | data | wall s | peak RSS MB | truncation |")
+    print("|---|---|---|---|---|")
+    labels = {
+        "stats": "statistics A, B, C",
+        "exact": "CKIL exact, full training",
+        "minibatch": "CKIL minibatch, same steps",
+        "bc": "BC, 10,000 updates",
+        "big_stats": "statistics, 10^5 transitions",
+        "huge_stats": "statistics, 10^6 transitions",
+        "pool_train": "CKIL default training, 1000-episode CartPole pool",
+    }
+    for name in names:
         r = res[name]
         data = f"{r.get('n_tuples', r['n_steps'])} {'tuples' if 'n_tuples' in r else 'steps'}"
-        print(f"| {label} | {data} | {r['wall_s']:.1f} | {r['peak_rss_mb']:.0f} |")
+        trunc = json.dumps(r.get("truncation")) if r.get("truncation") else "-"
+        print(f"| {labels[name]} | {data} | {r['wall_s']:.1f} | {r['peak_rss_mb']:.0f} | {trunc} |")
     print()
-    print(
-        f"exact / BC time ratio: {ex['wall_s'] / bc['wall_s']:.2f} (target <= 2); exact {ex['wall_s']:.1f}s (target <= 30 s)"
-    )
-    print(
-        f"10^5-transition statistics: {big['wall_s']:.1f}s (target <= 60 s), peak RSS {big['peak_rss_mb']:.0f} MB (target <= 4096 MB)"
-    )
+    if "exact" in res and "bc" in res:
+        ex, bc = res["exact"], res["bc"]
+        print(
+            f"exact / BC time ratio: {ex['wall_s'] / bc['wall_s']:.2f} (target <= 2); exact {ex['wall_s']:.1f}s (target <= 30 s)"
+        )
+    if "big_stats" in res:
+        big = res["big_stats"]
+        print(
+            f"10^5-transition statistics: {big['wall_s']:.1f}s (target <= 60 s), peak RSS {big['peak_rss_mb']:.0f} MB (target <= 4096 MB)"
+        )
+    if "huge_stats" in res:
+        huge = res["huge_stats"]
+        print(
+            f"10^6-transition statistics: {huge['wall_s']:.1f}s (target <= 300 s), peak RSS {huge['peak_rss_mb']:.0f} MB (target <= 8192 MB)"
+        )
     return 0
 
 
