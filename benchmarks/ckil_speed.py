@@ -76,7 +76,7 @@ def part(name: str) -> dict:
         zz, _, _ = learner.standardized(to_transitions(ds).quadruples())
         bw = learner._bandwidths(zz, len(zz), SCALE)
         t_bw = time.perf_counter() - t0
-        kde = learner._kde(bw).fit(
+        kde = learner._kde(bw, learner.config).fit(
             zz.states, zz.actions, zz.next_states, zz.next_actions, zz.n_actions
         )
         st = kde.balance_statistics(learner.config.balance_points)
