@@ -12,7 +12,7 @@ P = pi * T (equation (7)) by minimising the sample objective of Algorithm 1, ste
 
 with P_ji = P-hat(s'_j, a'_j | s_i, a_i) and T_ji = T-hat(s'_j | s_i, a_i). The balance term
 is quadratic in pi_j, ``sum_j B_j pi_j^2 - 2 A_j pi_j + C_j`` (A_j = sum_i P_ji T_ji,
-B_j = sum_i T_ji^2, C_j = sum_i P_ji^2; see ckil-notes section 1), so:
+B_j = sum_i T_ji^2, C_j = sum_i P_ji^2; see docs/algebra.md, section 1), so:
 
 ``mode = "exact"``
     A, B, C are computed once from kernel sums over the *whole* dataset; every gradient
@@ -22,7 +22,7 @@ B_j = sum_i T_ji^2, C_j = sum_i P_ji^2; see ckil-notes section 1), so:
     that batch alone (data, conditioning and balance points are all the batch) and takes one
     gradient step on its objective.
 
-Open choices of the paper (ckil-notes section 2), each a config option:
+Open choices of the paper (docs/algebra.md, section 2), each a config option:
 
 ``standardize``
     z-score states with the data's mean and std before the kernels (and as the policy's

@@ -22,7 +22,7 @@ The policy is a table of logits per cell with a softmax, trained by full-batch g
 descent with learning rate 0.5 and lam = 0.001 (Appendix F), 500 steps (unstated in the
 paper). ``loss_weighting`` is ``sum`` (the literal sums above; the ``paper`` preset),
 ``mean`` (divided by the number of terms) or ``normalized`` (each cell's terms divided by
-B_{s'}, the default). Measured (``benchmarks/mountaincar_tabular.py``): with ``sum`` the
+B_{s'}, the default). Measured (``ckil bench --profile mountaincar_tabular``; docs/results/mountaincar/): with ``sum`` the
 gradient of a cell scales with its visit count, lr 0.5 saturates the softmax in cells where
 the expert's action is mixed, and the KL to the expert *rises* again from tau = 3 to 15;
 ``normalized`` makes every cell's step O(1) and the KL falls monotonically with tau. Cells that never occur as a next state
