@@ -368,3 +368,16 @@ def test_usage_errors(capsys):
     assert "evaluate needs --policy FILE or --expert NAME" in run_error(
         capsys, "evaluate", "--env", "cartpole"
     )
+
+
+def test_train_paper_preset_takes_table1_h1_from_the_data(tmp_path, capsys, demo_file):
+    # demo_file: 2 CartPole-v1 episodes, so tau = 2 -> Table 1's tau = 1 row; an explicit
+    # --h1 wins over the table.
+    from ckil.density.bandwidth import paper_h1
+
+    args = ["train", "--algo", "ckil", "--preset", "paper", "--data", str(demo_file)]
+    args += ["--steps", "2", "--json"]
+    res = json.loads(run_ok(capsys, *args, "--out", str(tmp_path / "a.safetensors")))
+    assert res["config"]["h1"] == paper_h1("CartPole-v1", 2)
+    res = json.loads(run_ok(capsys, *args, "--h1", "0.3", "--out", str(tmp_path / "b.safetensors")))
+    assert res["config"]["h1"] == 0.3

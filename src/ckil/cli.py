@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import importlib
 import json
+import logging
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -216,6 +217,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         if v is not None:
             overrides[name] = v
     learner = make_learner(args.algo, preset=args.preset, **overrides)
+    if getattr(learner.config, "bandwidth", None) == "paper" and learner.config.h1 is None:
+        # The paper's Table 1 bandwidth depends on the environment and tau, which the
+        # algorithm never sees; here, at the boundary, they are the dataset's env_id and its
+        # number of episodes (as a benchmark profile's 'paper_table1_h1' table passes them).
+        from ckil.density.bandwidth import paper_h1
+
+        h1 = paper_h1(ds.env_id, len(ds.episodes))
+        learner = make_learner(args.algo, preset=args.preset, **{**overrides, "h1": h1})
+        logging.getLogger("ckil.cli").info(
+            "bandwidth 'paper': h1 = %g (Table 1, %s, tau = %d)", h1, ds.env_id, len(ds.episodes)
+        )
     result = learner.fit(_training_data(args, ds), progress=not args.no_progress)
     path = result.policy.save(args.out)
     if args.log:
