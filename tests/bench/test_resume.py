@@ -25,6 +25,9 @@ def _cmd(results):
         "--results",
         str(results),
         "--no-progress",
+        # One run per task: batched, the four repeats of this single cell are one task whose
+        # rows land together, and the kill could never fall between them.
+        "--no-batch",
     ]
 
 
