@@ -183,3 +183,37 @@ def test_env_tau_override_tables_apply_per_environment_and_tau():
     runs = expand_runs(parse(text))
     by_tau = {r.tau: r.overrides for r in runs}
     assert by_tau == {1: {"steps": 7, "lr": 0.01}, 3: {"steps": 5, "lr": 0.01}}
+
+
+def test_run_id_follows_the_effective_hyperparameters_not_only_the_overrides(monkeypatch):
+    """A changed default must change run_id, so that resuming an old results file retrains
+    the run instead of keeping a row trained under the old value."""
+    import dataclasses
+
+    from ckil.algorithms import get_learner_class
+
+    cfg = parse(BASE + "taus = [1]\nrepeats = 2\n")
+    before = [r.run_id for r in expand_runs(cfg)]
+    assert before == [r.run_id for r in expand_runs(cfg)]  # deterministic
+    assert len(set(before)) == 2
+
+    bc = get_learner_class("bc")
+    old = bc.Config
+    fields = {f.name: f for f in dataclasses.fields(old)}
+    new_cfg = dataclasses.make_dataclass(
+        old.__name__,
+        [
+            (n, f.type, dataclasses.field(default=f.default))
+            for n, f in fields.items()
+            if n != "steps"
+        ]
+        + [("steps", int, dataclasses.field(default=fields["steps"].default + 1))],
+        bases=old.__bases__,
+        frozen=old.__dataclass_params__.frozen,  # type: ignore[attr-defined]
+    )
+    monkeypatch.setattr(bc, "Config", new_cfg)
+    assert bc().config.steps == fields["steps"].default + 1
+    after = [r.run_id for r in expand_runs(cfg)]
+    assert set(after).isdisjoint(before)
+    monkeypatch.setattr(bc, "Config", old)
+    assert [r.run_id for r in expand_runs(cfg)] == before  # back to the old default

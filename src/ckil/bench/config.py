@@ -655,7 +655,7 @@ def expand_runs(cfg: SweepConfig, notices: list[str] | None = None) -> list[RunS
     """Every (experiment, environment, tau, algorithm, repeat) run of the sweep, in a stable
     order. Each algorithm's options are validated now (``make_learner``), so a typo in an
     override fails before any training."""
-    from ckil.algorithms.base import make_learner
+    from ckil.algorithms.base import config_to_dict, make_learner
 
     skipped: list[tuple[str, str]] = []
     runs: list[RunSpec] = []
@@ -671,9 +671,15 @@ def expand_runs(cfg: SweepConfig, notices: list[str] | None = None) -> list[RunS
                 for e in entries:
                     overrides = e.overrides_for(env_id, tau)
                     try:
-                        make_learner(e.algo, preset=e.preset, **overrides)
+                        learner = make_learner(e.algo, preset=e.preset, **overrides)
                     except ConfigError as err:
                         raise ConfigError(f"experiment {exp.name}, {e.label}: {err}") from None
+                    # The run's identity includes every effective hyperparameter, not only the
+                    # overrides: when a default or a preset changes, resuming retrains the run
+                    # instead of keeping a row trained under the old value. The seed is the
+                    # run's train_seed (set per run), so it is left out here.
+                    effective = config_to_dict(learner.config)
+                    effective.pop("seed", None)
                     for r in range(exp.repeats):
                         data_seed = derive_seed("data", cfg.seed, pool, env_id, tau, r)
                         train_seed = derive_seed("train", cfg.seed, env_id, tau, r)
@@ -697,7 +703,7 @@ def expand_runs(cfg: SweepConfig, notices: list[str] | None = None) -> list[RunS
                         }
                         runs.append(
                             RunSpec(
-                                run_id=stable_hash(spec)[:20],
+                                run_id=stable_hash({**spec, "algo_config": effective})[:20],
                                 config_hash=cfg.config_hash,
                                 config_name=cfg.name,
                                 ablation=e.ablation,

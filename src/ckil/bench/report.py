@@ -842,4 +842,38 @@ def _protocol(
             f"- Training wall time: {sum(train):.1f} s in total, {np.mean(train):.2f} s per run on average"
         )
     lines.append("")
+    lines += _experiment_times(latest)
+    return lines
+
+
+def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
+    """Per experiment: what its runs cost in worker seconds (a batched run is charged its
+    share of the batch's training plus its own evaluation), and when its rows landed."""
+    by_exp: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in latest:
+        if "run_wall_s" in r:
+            by_exp[r["experiment"]].append(r)
+    if not by_exp:
+        return []
+    lines = [
+        "### Wall time per experiment",
+        "",
+        "Worker seconds summed over the runs (one worker process runs one task at a time, so "
+        "with W workers the elapsed time is about the total divided by W); the evaluation part "
+        "is included in the total. First and last are the times the experiment's first and last "
+        "rows landed.",
+        "",
+        "| experiment | runs | total (s) | evaluation (s) | per run (s) | first row | last row |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for exp in sorted(by_exp, key=lambda e: min(r.get("finished_at", "") for r in by_exp[e])):
+        rs = by_exp[exp]
+        total = sum(float(r["run_wall_s"]) for r in rs)
+        ev = sum(float(r.get("eval_wall_s", 0.0)) for r in rs)
+        stamps = sorted(r["finished_at"] for r in rs if r.get("finished_at"))
+        first, last = (stamps[0], stamps[-1]) if stamps else ("-", "-")
+        lines.append(
+            f"| {exp} | {len(rs)} | {total:.0f} | {ev:.0f} | {total / len(rs):.1f} | {first} | {last} |"
+        )
+    lines.append("")
     return lines

@@ -1,0 +1,23 @@
+"""The report's per-experiment wall-time table (issue 13: wall time of each experiment)."""
+
+from ckil.bench.report import _experiment_times
+
+
+def _row(exp: str, run_s: float, eval_s: float, at: str) -> dict:
+    return {"experiment": exp, "run_wall_s": run_s, "eval_wall_s": eval_s, "finished_at": at}
+
+
+def test_experiment_times_sum_worker_seconds_and_order_by_first_row():
+    rows = [
+        _row("b", 10.0, 4.0, "2026-12-13T10:00:05+0000"),
+        _row("a", 2.0, 1.0, "2026-12-13T10:00:09+0000"),
+        _row("b", 30.0, 6.0, "2026-12-13T10:00:07+0000"),
+        {"experiment": "c", "status": "failed"},  # a row without timings is not counted
+    ]
+    lines = _experiment_times(rows)
+    table = [ln for ln in lines if ln.startswith("| ") and not ln.startswith("| experiment")]
+    assert table == [
+        "| b | 2 | 40 | 10 | 20.0 | 2026-12-13T10:00:05+0000 | 2026-12-13T10:00:07+0000 |",
+        "| a | 1 | 2 | 1 | 2.0 | 2026-12-13T10:00:09+0000 | 2026-12-13T10:00:09+0000 |",
+    ]
+    assert _experiment_times([{"experiment": "c"}]) == []
