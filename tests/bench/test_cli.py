@@ -134,3 +134,22 @@ def test_cli_errors_are_one_line(bench_env, capsys, tmp_path):
     assert "unknown profile 'nope'" in capsys.readouterr().err
     assert main(["report", "missing.jsonl"]) == 2
     assert "results file not found" in capsys.readouterr().err
+
+
+def test_only_runs_a_slice_and_the_whole_sweep_resumes_from_it(bench_env, capsys):
+    cfg = str(HERE / "tiny.toml")
+    args = ["bench", "--config", cfg, "--results", "s.jsonl", "--no-progress"]
+    assert main([*args, "--only", "experiment=figure1", "--only", "label=bc-copy"]) == 0
+    part = _runs("s.jsonl")
+    assert {(r["experiment"], r["label"]) for r in part} == {("figure1", "bc-copy")}
+    assert len(part) == 4  # 2 taus x 2 repeats
+    sweep = [r for r in read_rows("s.jsonl") if r["type"] == "sweep"][-1]
+    assert sweep["only"] == {"experiment": ["figure1"], "label": ["bc-copy"]}
+    capsys.readouterr()
+    assert main(args) == 0  # the whole sweep keeps the slice's rows and does the rest
+    total = len(expand_runs(load_config(cfg)))
+    assert f"{total - 4} runs done (0 failed), 4 already finished" in capsys.readouterr().out
+    assert len(_runs("s.jsonl")) == total
+    assert main([*args, "--only", "label=nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("ckil: error: --only label=nope matches no run")

@@ -13,11 +13,12 @@ from ckil.fileio import check_output
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from ckil.bench.config import load_config, load_profile
+    from ckil.bench.config import load_config, load_profile, parse_selection
     from ckil.bench.runner import run_sweep
 
     if args.profile and args.config:
         raise CkilError("give either --profile or --config, not both")
+    only = parse_selection(args.only or ())
     cfg = load_config(args.config) if args.config else load_profile(args.profile or "quick")
     results = args.results or f"bench-{cfg.name}.jsonl"
     check_output(results, inputs=[args.config], what="results file")
@@ -33,6 +34,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             retry_failed=args.retry_failed,
             progress=not args.no_progress,
             group=not args.no_batch,
+            only=only,
         )
     except KeyboardInterrupt:
         print(
@@ -121,6 +123,13 @@ def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
             action="store_true",
             help="train every run alone (default: the repeats of a cell in one batched model; "
             "the same numbers up to float rounding)",
+        )
+        b.add_argument(
+            "--only",
+            action="append",
+            metavar="KEY=V1,V2",
+            help="run only this slice of the sweep (repeatable; KEY: experiment, env, tau, label, "
+            "algorithm). Its runs keep their run_id, so the whole sweep later resumes from them",
         )
 
     with subcommand(

@@ -51,7 +51,7 @@ import dataclasses
 import hashlib
 import json
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -722,3 +722,54 @@ def expand_runs(cfg: SweepConfig, notices: list[str] | None = None) -> list[RunS
                 + ", ".join(where_list)
             )
     return runs
+
+
+SELECT_KEYS = ("experiment", "env", "tau", "label", "algorithm")
+
+
+def parse_selection(items: Sequence[str]) -> dict[str, tuple[str, ...]]:
+    """``["experiment=figure1,figure2", "label=bc"]`` -> ``{"experiment": ("figure1",
+    "figure2"), "label": ("bc",)}`` (the ``ckil bench --only`` syntax); a key given twice
+    takes the union of its values."""
+    out: dict[str, tuple[str, ...]] = {}
+    for item in items:
+        key, sep, values = item.partition("=")
+        key = key.strip()
+        if not sep or key not in SELECT_KEYS or not values.strip():
+            raise ConfigError(
+                f"--only {item!r}: expected KEY=V1,V2,... with KEY one of {', '.join(SELECT_KEYS)}"
+            )
+        vals = tuple(v.strip() for v in values.split(",") if v.strip())
+        out[key] = tuple(dict.fromkeys(out.get(key, ()) + vals))
+    return out
+
+
+def select_runs(runs: Sequence[RunSpec], selection: Mapping[str, Sequence[str]]) -> list[RunSpec]:
+    """The runs of a sweep that match every key of ``selection`` (a run matches a key when
+    its value is one of the listed ones). A selected run keeps its ``run_id``, so a slice of a
+    sweep and the whole sweep share one results file: the whole sweep later skips what the
+    slice finished. A listed value that matches no run of the sweep is an error naming the
+    values it could have been."""
+    if not selection:
+        return list(runs)
+
+    def value(r: RunSpec, key: str) -> str:
+        return {
+            "experiment": r.experiment,
+            "env": r.env_id,
+            "tau": str(r.tau),
+            "label": r.label,
+            "algorithm": r.algo,
+        }[key]
+
+    for key, wanted in selection.items():
+        if key not in SELECT_KEYS:
+            raise ConfigError(f"unknown selection key {key!r}; use one of {', '.join(SELECT_KEYS)}")
+        have = sorted({value(r, key) for r in runs}, key=lambda v: (len(v), v))
+        missing = [w for w in wanted if w not in have]
+        if missing:
+            raise ConfigError(
+                f"--only {key}={','.join(missing)} matches no run of the sweep; "
+                f"its {key} values are: {', '.join(have)}"
+            )
+    return [r for r in runs if all(value(r, k) in set(v) for k, v in selection.items())]

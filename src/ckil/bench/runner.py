@@ -31,7 +31,7 @@ import platform
 import socket
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from ckil.algorithms.base import FitResult, Learner, config_to_dict
-from ckil.bench.config import RunSpec, SweepConfig, expand_runs, stable_hash
+from ckil.bench.config import RunSpec, SweepConfig, expand_runs, select_runs, stable_hash
 from ckil.bench.store import ResultsStore
 from ckil.data.transitions import Transitions
 from ckil.errors import CkilError
@@ -364,8 +364,13 @@ def run_sweep(
     retry_failed: bool = False,
     progress: bool = True,
     group: bool = True,
+    only: Mapping[str, Sequence[str]] | None = None,
 ) -> dict[str, Any]:
     """Run every unfinished run of ``cfg``, appending rows to ``results`` as they finish.
+
+    ``only`` restricts the sweep to a slice (:func:`ckil.bench.config.select_runs`, e.g.
+    ``{"experiment": ["figure1"], "env": ["CartPole-v1"]}``); the slice's runs keep their
+    ``run_id``, so the whole sweep later resumes from what the slice finished.
 
     With ``group`` (the default) the unfinished repeats of each cell are one task that trains
     them in one batched model (:func:`execute_group`); rows stay one per run and the numbers
@@ -389,6 +394,7 @@ def run_sweep(
             retry_failed=retry_failed,
             progress=progress,
             group=group,
+            only=dict(only or {}),
         )
     finally:
         store.close()
@@ -405,6 +411,7 @@ def _run_sweep(
     retry_failed: bool,
     progress: bool,
     group: bool,
+    only: dict[str, Sequence[str]],
 ) -> dict[str, Any]:
     from ckil.bench.pools import get_pool, pool_source
     from ckil.progress import progress_bar
@@ -420,6 +427,9 @@ def _run_sweep(
         logger.info(f"notice: {n}")
     if not runs:
         raise CkilError(f"sweep {cfg.name!r} has no runs (no registered algorithm matched)")
+    runs = select_runs(runs, only)
+    if not runs:
+        raise CkilError(f"sweep {cfg.name!r}: no run matches every key of the selection {only}")
     failed_ids = {r["run_id"] for r in store.rows if r["type"] == "run" and r["status"] == "failed"}
 
     def pending(rid: str) -> bool:
@@ -514,6 +524,7 @@ def _run_sweep(
                 "torch_threads_per_worker": threads,
                 "ray_address": ray_address,
                 "runs_total": len(runs),
+                "only": {k: list(v) for k, v in only.items()},
                 "runs_done": done_now,
                 "runs_failed": n_failed,
                 "interrupted": interrupted,
