@@ -1,0 +1,63 @@
+"""The premise of benchmarks/convergence_snapshots.py: the policy read after k updates of a
+longer run is the final policy of a run trained for k updates (same data, seeds, batching)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ckil.algorithms import make_learner
+from ckil.data import to_transitions
+
+_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "convergence_snapshots.py"
+_spec = importlib.util.spec_from_file_location("convergence_snapshots", _PATH)
+assert _spec is not None and _spec.loader is not None
+snapshots = importlib.util.module_from_spec(_spec)
+sys.modules["convergence_snapshots"] = snapshots
+_spec.loader.exec_module(snapshots)
+
+SMALL: dict[str, dict[str, object]] = {
+    "bc": {"batch_size": 16},
+    "rcal": {"batch_size": 16},
+    "iq_learn": {"batch_size": 16, "lr": 1e-3},
+    "avril": {"batch_size": 16, "lr": 1e-3},
+    "edm": {"batch_size": 16, "buffer_size": 100, "sgld_steps": 3},
+    "valuedice": {"batch_size": 16, "actor_lr": 1e-3},
+}
+# log_every 7 puts no log point at update 9 or 23: a snapshot must not depend on one.
+BUDGETS = (9, 23)
+
+
+def test_every_snapshot_learner_is_listed():
+    assert set(SMALL) == set(snapshots.SNAPSHOT_ALGOS)
+
+
+@pytest.mark.parametrize("name", sorted(SMALL))
+def test_snapshot_is_the_shorter_run(name, cartpole_demos):
+    data = [to_transitions(cartpole_demos, stride=2, offset="random", seed=s) for s in range(2)]
+    seeds = [3, 4]
+    learner = make_learner(name, log_every=7, **SMALL[name])
+    snaps = snapshots.fit_snapshots(learner, data, seeds, BUDGETS)
+    assert sorted(snaps) == list(BUDGETS)
+    probe = np.concatenate([d.states for d in data])
+    for k in BUDGETS:
+        plain = make_learner(name, log_every=7, steps=k, **SMALL[name]).fit_many(data, seeds)
+        for snap, ref in zip(snaps[k], plain, strict=True):
+            np.testing.assert_allclose(
+                snap.policy.scores(probe), ref.policy.scores(probe), rtol=1e-6, atol=1e-7
+            )
+            assert snap.policy.config == ref.policy.config
+            assert snap.policy.config["steps"] == k
+            last = {n: v for n, v in ref.log.last().items() if n != "step"}
+            got = {n: v for n, v in snap.log.last().items() if n != "step"}
+            assert got.keys() == last.keys()
+            np.testing.assert_allclose(list(got.values()), list(last.values()), rtol=1e-6)
+
+
+def test_snapshot_refuses_a_staged_learner(cartpole_demos):
+    with pytest.raises(ValueError, match="only proven"):
+        snapshots.fit_snapshots(make_learner("dsfn"), [cartpole_demos], [0], [5])
