@@ -24,8 +24,8 @@ CONF = "tests/algorithms/test_conformance.py"
 MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     "ckil_entropy_sign_sum": (
         "algorithms/ckil.py",
-        "return quad.sum(), lam * plogp.sum()",
-        "return quad.sum(), -lam * plogp.sum()",
+        "return quad.sum(-1), lam * plogp.sum(-1)",
+        "return quad.sum(-1), -lam * plogp.sum(-1)",
         [
             "tests/algorithms/test_ckil.py::test_balance_loss_by_hand",
             "tests/algorithms/test_ckil.py::test_entropy_term_pulls_towards_uniform",
@@ -33,8 +33,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "ckil_entropy_sign_mean": (
         "algorithms/ckil.py",
-        "return quad.sum() / (quad.shape[0] * n_cond), lam * plogp.mean()",
-        "return quad.sum() / (quad.shape[0] * n_cond), -lam * plogp.mean()",
+        "return quad.sum(-1) / (n_j * n_cond), lam * plogp.sum(-1) / n_s",
+        "return quad.sum(-1) / (n_j * n_cond), -lam * plogp.sum(-1) / n_s",
         [
             "tests/algorithms/test_ckil.py::test_balance_loss_by_hand",
             "tests/algorithms/test_ckil.py::test_entropy_term_pulls_towards_uniform",
@@ -42,8 +42,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "ckil_entropy_sign_normalized": (
         "algorithms/ckil.py",
-        "return (w * quad).mean(), lam * plogp.mean()",
-        "return (w * quad).mean(), -lam * plogp.mean()",
+        "return (w * quad).sum(-1) / n_j, lam * plogp.sum(-1) / n_s",
+        "return (w * quad).sum(-1) / n_j, -lam * plogp.sum(-1) / n_s",
         [
             "tests/algorithms/test_ckil.py::test_balance_loss_by_hand",
             "tests/algorithms/test_ckil.py::test_entropy_term_pulls_towards_uniform",

@@ -21,6 +21,9 @@ SMALL: dict[str, dict[str, object]] = {
     "valuedice": {"steps": 5, "batch_size": 16, "actor_lr": 1e-3},
     "ckil": {"steps": 40, "batch_size": 16, "h1": 0.05},
     "ckil_minibatch": {"steps": 20, "batch_size": 16, "h1": 0.05, "mode": "minibatch"},
+    # the default bandwidth_scale = 0: the held-out scale selection, its candidate fits of
+    # all runs trained in one batched model, then the final fits
+    "ckil_select": {"steps": 20, "batch_size": 16, "scale_grid": (1.0, 0.1, 0.01)},
 }
 NOT_BATCHED = {"dsfn", "ckil_tabular", "bc_tabular"}  # see their docstrings
 
@@ -32,7 +35,7 @@ def _datasets(demos: Dataset) -> list:
 
 @pytest.mark.parametrize("key", sorted(SMALL))
 def test_batched_equals_alone(key, cartpole_demos):
-    name = key.split("_minibatch")[0]
+    name = "ckil" if key.startswith("ckil") else key
     data = _datasets(cartpole_demos)
     sizes = {len(d) for d in data}
     learner = make_learner(name, **SMALL[key])
@@ -51,6 +54,30 @@ def test_batched_equals_alone(key, cartpole_demos):
         assert res.log.info.get("batched_runs") == 3 or len(sizes) > 1
         np.testing.assert_allclose(
             res.log.column("loss"), alone.log.column("loss"), rtol=1e-4, atol=1e-6
+        )
+        if key == "ckil_select":
+            got, want = res.log.info["scale_selection"], alone.log.info["scale_selection"]
+            assert got["chosen"] == want["chosen"]
+            np.testing.assert_allclose(got["brier"], want["brier"], rtol=1e-5)
+
+
+@pytest.mark.parametrize("weighting", ["sum", "mean", "normalized"])
+def test_ckil_runs_of_different_sizes_batch_like_alone(weighting, cartpole_demos):
+    """Exact-mode CKIL runs with 500, 336 and 250 balance points and batch_size 400: the first
+    draws 400 points per update, the others use all of theirs, in one batched model."""
+    data = [to_transitions(cartpole_demos, stride=s) for s in (4, 6, 8)]
+    opts = {"steps": 15, "batch_size": 400, "h1": 0.05, "loss_weighting": weighting}
+    seeds = [1, 2, 3]
+    together = make_learner("ckil", **opts).fit_many(data, seeds)
+    probe = data[0].states
+    for d, seed, res in zip(data, seeds, together):
+        alone = make_learner("ckil", **opts, seed=seed).fit(d)
+        assert res.log.info["batched_runs"] == 3
+        np.testing.assert_allclose(
+            res.policy.scores(probe), alone.policy.scores(probe), rtol=1e-4, atol=1e-5
+        )
+        np.testing.assert_allclose(
+            res.log.column("loss"), alone.log.column("loss"), rtol=1e-5, atol=1e-9
         )
 
 

@@ -158,3 +158,42 @@ def test_subsampled_transitions_and_neighbors_backend(cartpole):
     np.testing.assert_allclose(
         dense.policy.action_probabilities(x), sparse.policy.action_probabilities(x), atol=1e-4
     )
+
+
+@pytest.mark.parametrize("weighting", ["sum", "mean", "normalized"])
+def test_balance_loss_of_padded_runs_equals_each_run_alone(weighting):
+    """Two runs on a run axis, the second padded (a zero-statistics point, a state row of
+    weight 0): each run's terms are its own."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    probs = torch.softmax(torch.randn(2, 3, 2, generator=g, dtype=torch.float64), -1)
+    one = _TorchStats(
+        state_index=torch.tensor([0, 1, 2]),
+        actions=torch.tensor([1, 0, 1]),
+        A=torch.tensor([0.2, 0.6, 0.1], dtype=torch.float64),
+        B=torch.tensor([1.0, 2.0, 0.5], dtype=torch.float64),
+        C=torch.tensor([0.1, 0.5, 0.3], dtype=torch.float64),
+    )
+    two = _TorchStats(  # two points on two states
+        state_index=torch.tensor([0, 1]),
+        actions=torch.tensor([0, 0]),
+        A=torch.tensor([0.3, 0.4], dtype=torch.float64),
+        B=torch.tensor([1.5, 1.0], dtype=torch.float64),
+        C=torch.tensor([0.2, 0.2], dtype=torch.float64),
+    )
+    both = _TorchStats(
+        state_index=torch.tensor([[0, 1, 2], [0, 1, 0]]),
+        actions=torch.tensor([[1, 0, 1], [0, 0, 0]]),
+        A=torch.stack([one.A, torch.cat([two.A, torch.zeros(1, dtype=torch.float64)])]),
+        B=torch.stack([one.B, torch.cat([two.B, torch.zeros(1, dtype=torch.float64)])]),
+        C=torch.stack([one.C, torch.cat([two.C, torch.zeros(1, dtype=torch.float64)])]),
+        n_points=torch.tensor([3.0, 2.0], dtype=torch.float64),
+        state_weight=torch.tensor([[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]], dtype=torch.float64),
+    )
+    n_cond = torch.tensor([5.0, 4.0], dtype=torch.float64)
+    bal, ent = balance_loss(probs, both, weighting, 0.1, n_cond)
+    for r, (stats, states) in enumerate([(one, 3), (two, 2)]):
+        b1, e1 = balance_loss(probs[r, :states], stats, weighting, 0.1, float(n_cond[r]))
+        assert bal[r].item() == pytest.approx(b1.item(), rel=1e-12)
+        assert ent[r].item() == pytest.approx(e1.item(), rel=1e-12)

@@ -166,3 +166,24 @@ def test_fit_callbacks_see_every_log_point(cartpole_demos):
     events = []
     res = make_learner("bc", steps=7, log_every=3).fit(cartpole_demos, callbacks=[events.append])
     assert [e.step for e in events] == [0, 3, 6] == res.log.column("step").tolist()
+
+
+def test_engine_adam_is_bitwise_the_default_adam():
+    """Every learner's Adam (multi-tensor) gives the same parameters as torch's default
+    per-tensor loop, so switching to it changed no result."""
+    from ckil.algorithms.engine import adam
+
+    g = torch.Generator().manual_seed(0)
+    start = [torch.randn(3, 16, 8, generator=g), torch.randn(3, 16, generator=g)]
+    grads = [[torch.randn(p.shape, generator=g) for p in start] for _ in range(50)]
+    out = []
+    for make in (lambda ps: adam(ps, lr=1e-2), lambda ps: torch.optim.Adam(ps, lr=1e-2)):
+        ps = [p.clone().requires_grad_(True) for p in start]
+        opt = make(ps)
+        for gs in grads:
+            for p, gr in zip(ps, gs):
+                p.grad = gr.clone()
+            opt.step()
+        out.append([p.detach() for p in ps])
+    for a, b in zip(*out):
+        assert torch.equal(a, b)

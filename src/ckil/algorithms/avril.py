@@ -46,7 +46,7 @@ import torch
 from torch import Tensor
 
 from ckil.algorithms.base import Learner, MLPConfig, TrainConfig, option
-from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP, adam
 from ckil.data.transitions import Transitions
 from ckil.errors import ConfigError, DataError
 from ckil.policies import MLPPolicy, build_mlp
@@ -143,7 +143,7 @@ class AVRIL(Learner[AVRILConfig, AVRILState]):
         q = StackedMLP.from_modules([n[0] for n in nets], cfg.activation)
         encoder = StackedMLP.from_modules([n[1] for n in nets], cfg.activation)
         mlp = MLPRuns.from_net(q, quads, standardize=cfg.normalize_obs)
-        opt = torch.optim.Adam([*q.parameters(), *encoder.parameters()], lr=cfg.lr)
+        opt = adam([*q.parameters(), *encoder.parameters()], lr=cfg.lr)
         rows = RunData.stack(
             [
                 {

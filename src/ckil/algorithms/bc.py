@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ckil.algorithms.base import Learner, MLPConfig, TrainConfig
-from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP, adam
 from ckil.data.transitions import Transitions
 from ckil.policies import MLPPolicy
 
@@ -60,7 +60,7 @@ class BC(Learner[BCConfig, BCState]):
         mlp = MLPRuns.build(data, cfg, runs)
         return BCState(
             mlp.net,
-            torch.optim.Adam(mlp.net.parameters(), lr=cfg.lr),
+            adam(mlp.net.parameters(), lr=cfg.lr),
             RunData.stack(
                 [
                     {"s": mlp.normalized(r, d.states), "a": torch.as_tensor(d.actions)}

@@ -76,9 +76,17 @@ Open choices of the paper (docs/algebra.md, section 2), each a config option:
 Defaults of the paper (Appendix F): policy MLP 64-32 ReLU + softmax, Adam lr 0.01,
 lam = 0.001. Unstated in the paper and chosen here: 2,000 updates; ``batch_size`` 64 (the
 baselines' batch size): in minibatch mode the tuples of each CKDE batch, in exact mode the
-balance points drawn (without replacement) for each update, their statistics having been
-computed over the whole dataset (``batch_size = 0`` uses every balance point in every update).
+balance points of each update, their statistics having been computed over the whole dataset
+(``batch_size = 0`` uses every balance point in every update). Exact mode takes them in passes
+over a random permutation of the balance points drawn from the run's torch generator (each
+update a block of ``batch_size`` distinct points; a fresh permutation after every pass), so
+that a run's draws are the same whether it trains alone or batched with others
+(:meth:`Learner.fit_many`).
 Readout: argmax of the policy (deterministic evaluation).
+
+With the default ``bandwidth_scale = 0`` the candidate fits of :func:`select_bandwidth_scale`
+(one per scale of ``scale_grid``, of every run of a :meth:`Learner.fit_many`) train together
+in one batched model before the final fits.
 
 Before the first gradient step the range of the per-point optimum A_j / B_j is logged
 (``log.info["pi_star"]``): values far from [0, 1] mean the estimator is mis-scaled
@@ -99,7 +107,7 @@ import torch
 from torch import Tensor
 
 from ckil.algorithms.base import Learner, RunConfig, TrainingLog, obs_stats, option
-from ckil.algorithms.engine import Batch, MLPRuns, Runs, StackedMLP, Stage
+from ckil.algorithms.engine import Batch, MLPRuns, Runs, StackedMLP, Stage, adam
 from ckil.data.transitions import Transitions
 from ckil.density.bandwidth import rule_of_thumb, select_bandwidth_cv
 from ckil.density.ckde import BalanceStatistics, ConditionalKDE
@@ -242,58 +250,174 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def balance_loss(
-    probs: Tensor, stats: Any, weighting: str, lam: float, n_cond: int
-) -> tuple[Tensor, Tensor]:
-    """(balance term, entropy term) of the objective for policy probabilities ``probs``
-    (``(n_states, c)`` torch tensor over ``stats.unique_states``) and torch statistics.
-
-    ``stats`` needs ``state_index``, ``actions``, ``A``, ``B``, ``C`` as tensors."""
-    pi = probs[stats.state_index, stats.actions]
-    quad = stats.B * pi * pi - 2.0 * stats.A * pi + stats.C
-    plogp = (probs * torch.log(probs.clamp_min(1e-30))).sum(1)
-    if weighting == "sum":
-        return quad.sum(), lam * plogp.sum()
-    if weighting == "mean":
-        return quad.sum() / (quad.shape[0] * n_cond), lam * plogp.mean()
-    safe_b = torch.where(stats.B > 0, stats.B, torch.ones_like(stats.B))
-    w = torch.where(stats.B > 0, 1.0 / safe_b, torch.zeros_like(stats.B))
-    return (w * quad).mean(), lam * plogp.mean()
-
-
 @dataclass
 class _TorchStats:
+    """Balance points in torch: for each point j its state row (``state_index``, into the
+    ``probs`` that :func:`balance_loss` receives), its action and A_j, B_j, C_j.
+
+    With a leading run axis (``(R, n_j)``) the runs may hold different numbers of points and
+    states: ``n_points`` (``(R,)``) counts each run's points (padding points carry
+    A = B = C = 0, so they add nothing) and ``state_weight`` (``(R, n_s)``, 0 or 1) marks the
+    state rows that count in the entropy term once each (padding and repeated rows are 0).
+    ``None`` means every point and every state row counts."""
+
     state_index: Tensor
     actions: Tensor
     A: Tensor
     B: Tensor
     C: Tensor
+    n_points: Tensor | None = None
+    state_weight: Tensor | None = None
 
 
-def _to_torch(
-    st: BalanceStatistics, rows: np.ndarray | None = None
-) -> tuple[_TorchStats, np.ndarray]:
-    """Torch statistics (optionally for a subset of balance points) and their unique states."""
-    sel = np.arange(st.A.shape[0]) if rows is None else rows
-    used, inv = np.unique(st.state_index[sel], return_inverse=True)
-    ts = _TorchStats(
-        torch.as_tensor(inv),
-        torch.as_tensor(st.actions[sel]),
-        torch.as_tensor(st.A[sel]),
-        torch.as_tensor(st.B[sel]),
-        torch.as_tensor(st.C[sel]),
-    )
-    return ts, st.unique_states[used]
+def balance_loss(
+    probs: Tensor, stats: _TorchStats, weighting: str, lam: float, n_cond: Any
+) -> tuple[Tensor, Tensor]:
+    """(balance term, entropy term) of the objective for policy probabilities ``probs``
+    (``(n_states, c)``, or ``(R, n_states, c)`` for R runs at once) at the state rows that
+    ``stats`` indexes, with ``n_cond`` conditioning points (a number or ``(R,)``).
+
+    Balance term: ``sum_j B_j pi_j^2 - 2 A_j pi_j + C_j`` (``sum``), that divided by
+    ``n_j * n_cond`` (``mean``), or ``mean_j (B_j pi_j^2 - 2 A_j pi_j + C_j) / B_j``
+    (``normalized``, points with B_j = 0 weighted 0). Entropy term: ``lam`` times the sum
+    (``sum``) or the mean (otherwise) of ``sum_a pi log pi`` over the balance states."""
+    c = probs.shape[-1]
+    pi = torch.gather(probs.flatten(-2), -1, stats.state_index * c + stats.actions)
+    quad = stats.B * pi * pi - 2.0 * stats.A * pi + stats.C
+    plogp = (probs * torch.log(probs.clamp_min(1e-30))).sum(-1)
+    n_j: Any = quad.shape[-1] if stats.n_points is None else stats.n_points
+    n_s: Any = plogp.shape[-1]
+    if stats.state_weight is not None:
+        plogp = plogp * stats.state_weight
+        n_s = stats.state_weight.sum(-1)
+    if weighting == "sum":
+        return quad.sum(-1), lam * plogp.sum(-1)
+    if weighting == "mean":
+        return quad.sum(-1) / (n_j * n_cond), lam * plogp.sum(-1) / n_s
+    safe_b = torch.where(stats.B > 0, stats.B, torch.ones_like(stats.B))
+    w = torch.where(stats.B > 0, 1.0 / safe_b, torch.zeros_like(stats.B))
+    return (w * quad).sum(-1) / n_j, lam * plogp.sum(-1) / n_s
+
+
+def _padded(rows: Sequence[np.ndarray | Tensor], width: int, dtype: torch.dtype) -> Tensor:
+    """Per-run 1-d (or 2-d) arrays stacked on a run axis, zero-padded to ``width`` rows."""
+    first = torch.as_tensor(rows[0])
+    out = torch.zeros((len(rows), width, *first.shape[1:]), dtype=dtype)
+    for r, x in enumerate(rows):
+        out[r, : len(x)] = torch.as_tensor(x, dtype=dtype)
+    return out
+
+
+class _BalancePoints:
+    """The balance points of R runs (their statistics), stacked and padded on a run axis,
+    and the draw of each update's points.
+
+    With ``0 < batch_size`` below a run's number of points n, the run's updates take its
+    points in passes: each pass is a fresh random permutation of the n points (from the
+    run's own torch generator, so the same draw whether the run trains alone or with
+    others), cut into ``n // batch_size`` consecutive blocks of ``batch_size``, one block per
+    update (so every update's points are a uniform random subset without replacement, and
+    no point repeats within a pass; the ``n mod batch_size`` left over are skipped in that
+    pass). A run with at most ``batch_size`` points (or ``batch_size = 0``) uses all of them
+    in every update and draws nothing."""
+
+    def __init__(self, stats: Sequence[BalanceStatistics], batch_size: int, weighting: str) -> None:
+        orders = [np.argsort(st.state_index, kind="stable") for st in stats]  # by state
+        self.n = [int(st.A.shape[0]) for st in stats]
+        width, n_states = max(self.n), max(int(st.unique_states.shape[0]) for st in stats)
+        self.state_index = _padded(
+            [st.state_index[o] for st, o in zip(stats, orders, strict=True)], width, torch.long
+        )
+        self.actions = _padded(
+            [st.actions[o] for st, o in zip(stats, orders, strict=True)], width, torch.long
+        )
+        # A, B, C side by side (one gather per update); padding points have A = B = C = 0
+        self.abc = _padded(
+            [np.stack([st.A[o], st.B[o], st.C[o]], 1) for st, o in zip(stats, orders, strict=True)],
+            width,
+            torch.float64,
+        )
+        self.states = _padded([st.unique_states for st in stats], n_states, torch.float32)
+        self.n_cond = torch.tensor([float(st.n_cond) for st in stats], dtype=torch.float64)
+        self.drawn = [0 < batch_size < n for n in self.n]
+        self.k = [batch_size if d else n for d, n in zip(self.drawn, self.n, strict=True)]
+        self.scale = torch.tensor(
+            [
+                n / k if d and weighting == "sum" else 1.0
+                for n, k, d in zip(self.n, self.k, self.drawn, strict=True)
+            ],
+            dtype=torch.float64,
+        )
+        rows = torch.arange(n_states)
+        counts = torch.tensor([st.unique_states.shape[0] for st in stats])
+        a, b, c = self.abc.unbind(-1)
+        self.full = _TorchStats(
+            self.state_index,
+            self.actions,
+            a,
+            b,
+            c,
+            torch.tensor(self.n, dtype=torch.float64),
+            (rows[None] < counts[:, None]).double(),
+        )
+        if any(self.drawn):
+            self.width = max(self.k)
+            # Each run's current permutation; a run that takes all its points keeps the
+            # identity (its positions past n are padding points).
+            self.perm = torch.arange(width).repeat(len(stats), 1)
+            self.blocks = [n // k for n, k in zip(self.n, self.k, strict=True)]
+            self.pos = [b if d else 0 for b, d in zip(self.blocks, self.drawn, strict=True)]
+            self.valid = torch.arange(self.width)[None] < torch.tensor(self.k)[:, None]
+            self.n_drawn = torch.tensor(self.k, dtype=torch.float64)
+            self.cols = torch.arange(self.width)
+            self.flat_states = self.states.reshape(-1, self.states.shape[-1])
+            self.flat_abc = self.abc.reshape(-1, 3)
+            self.state_base = (torch.arange(len(stats)) * n_states)[:, None]
+            self.point_base = (torch.arange(len(stats)) * width)[:, None]
+
+    def draw(self, generators: Sequence[torch.Generator]) -> tuple[Tensor, _TorchStats]:
+        """This update's points: network inputs ``(R, K, d)`` and their statistics."""
+        if not any(self.drawn):
+            return self.states, self.full
+        offsets = []
+        for r, g in enumerate(generators):
+            if self.drawn[r]:
+                if self.pos[r] == self.blocks[r]:  # a new pass
+                    self.perm[r, : self.n[r]] = torch.randperm(self.n[r], generator=g)
+                    self.pos[r] = 0
+                offsets.append(self.pos[r] * self.k[r])
+                self.pos[r] += 1
+            else:
+                offsets.append(0)
+        idx = self.perm.gather(1, torch.tensor(offsets)[:, None] + self.cols)
+        idx = idx.sort(dim=1).values  # ascending: the points of one state are adjacent
+        si = self.state_index.gather(1, idx)
+        first = torch.ones_like(self.valid)
+        first[:, 1:] = si[:, 1:] != si[:, :-1]
+        # each point's state and statistics, by flat row indices (index_select is cheap)
+        x = self.flat_states.index_select(0, (si + self.state_base).flatten())
+        x = x.view(*si.shape, -1)
+        abc = self.flat_abc.index_select(0, (idx + self.point_base).flatten())
+        a, b, c = abc.view(*idx.shape, 3).unbind(-1)
+        stats = _TorchStats(
+            self.cols.expand(len(self.n), -1),
+            self.actions.gather(1, idx),
+            a,
+            b,
+            c,
+            self.n_drawn,
+            (first & self.valid).double(),
+        )
+        return x, stats
 
 
 @dataclass
 class _Run:
-    """One run's fixed statistics (exact mode) or data and bandwidths (minibatch mode)."""
+    """One run's kernel-coordinate tuples and bandwidths (minibatch mode refits CKDE on them
+    at every update)."""
 
     z: Transitions
     bw: dict[str, Any]
-    stats: BalanceStatistics | None = None
-    full: tuple[_TorchStats, np.ndarray] | None = None
     first: bool = True
 
 
@@ -305,6 +429,7 @@ class CKILState:
     runs: Runs
     per_run: list[_Run]
     cfg: CKILConfig
+    points: _BalancePoints | None = None
 
 
 class CKIL(Learner[CKILConfig, CKILState]):
@@ -396,45 +521,69 @@ class CKIL(Learner[CKILConfig, CKILState]):
         return cfg.mode  # runs differ in their balance points; each run's loss is its own
 
     def init_state(self, data: Sequence[Transitions], cfg: CKILConfig, runs: Runs) -> CKILState:
-        per_run, stats_states = [], []
-        for r, d in enumerate(data):
+        zs, norms = [], []
+        for d in data:
             q = d.quadruples()
             if len(q) == 0:
                 raise DataError(
                     "ckil: the data holds no (s, a, s', a') tuple (every episode has length 1, "
                     "or subsampling kept only last steps); CKIL needs a next action for each tuple"
                 )
+            z, mean, std = self.standardized(q, cfg)
+            zs.append(z)
+            norms.append((mean, std))
+        scales = [cfg.bandwidth_scale] * len(zs)
+        if cfg.bandwidth_scale == 0 and cfg.h1 is None:
+            for r, (scale, selection) in enumerate(select_bandwidth_scales(cfg, data, runs.seeds)):
+                scales[r] = scale
+                runs.logs[r].info["scale_selection"] = selection
+        bws = []
+        for r, z in enumerate(zs):
             rc = dataclasses.replace(cfg, seed=runs.seeds[r])  # this run's seed
-            z, mean, std = self.standardized(q, rc)
-            stats_states.append((mean, std))
             n_est = len(z) if cfg.mode == "exact" else min(cfg.batch_size, len(z))
-            log = runs.logs[r]
-            scale = cfg.bandwidth_scale
-            if cfg.bandwidth_scale == 0 and cfg.h1 is None:
-                scale, selection = select_bandwidth_scale(rc, d)
-                log.info["scale_selection"] = selection
-            bw = self._bandwidths(z, n_est, scale, rc)
-            log.info.update({"bandwidth": bw, "n_tuples": len(z), "mode": cfg.mode})
+            bw = self._bandwidths(z, n_est, scales[r], rc)
+            runs.logs[r].info.update({"bandwidth": bw, "n_tuples": len(z), "mode": cfg.mode})
             logger.info("ckil: %d tuples, h1=%.4g from %s", len(z), bw["h1"], bw["source"])
-            run = _Run(z, bw)
-            if cfg.mode == "exact":
-                kde = self._kde(bw, cfg).fit(
-                    z.states, z.actions, z.next_states, z.next_actions, z.n_actions
-                )
-                run.stats = kde.balance_statistics(cfg.balance_points)
-                log.info.update(
-                    {
-                        "backend": run.stats.backend,
-                        "nnz": run.stats.nnz,
-                        "h2": kde.h2_,
-                        "h3": kde.h3_,
-                        "truncation": kde.truncation_,
-                    }
-                )
-                self._report_pi_star(run.stats, log)
-                run.full = _to_torch(run.stats)
-            per_run.append(run)
-        q0 = data[0]
+            bws.append(bw)
+        stats = None
+        if cfg.mode == "exact":
+            stats = [
+                self._exact_stats(z, bw, cfg, log)
+                for z, bw, log in zip(zs, bws, runs.logs, strict=True)
+            ]
+        return self._state(zs, norms, bws, stats, cfg, runs)
+
+    def _exact_stats(
+        self, z: Transitions, bw: dict[str, Any], cfg: CKILConfig, log: TrainingLog
+    ) -> BalanceStatistics:
+        """Exact mode's balance statistics of one run, from kernel sums over all its tuples."""
+        kde = self._kde(bw, cfg).fit(
+            z.states, z.actions, z.next_states, z.next_actions, z.n_actions
+        )
+        st = kde.balance_statistics(cfg.balance_points)
+        log.info.update(
+            {
+                "backend": st.backend,
+                "nnz": st.nnz,
+                "h2": kde.h2_,
+                "h3": kde.h3_,
+                "truncation": kde.truncation_,
+            }
+        )
+        self._report_pi_star(st, log)
+        return st
+
+    def _state(
+        self,
+        zs: Sequence[Transitions],
+        norms: Sequence[tuple[np.ndarray, np.ndarray]],
+        bws: Sequence[dict[str, Any]],
+        stats: Sequence[BalanceStatistics] | None,
+        cfg: CKILConfig,
+        runs: Runs,
+    ) -> CKILState:
+        """Policy networks (initialised per run), optimiser and balance points of the runs."""
+        q0 = zs[0]
         net = StackedMLP.build(runs, q0.obs_dim, q0.n_actions, cfg.hidden, cfg.activation)
         mlp = MLPRuns(
             net,
@@ -442,66 +591,49 @@ class CKIL(Learner[CKILConfig, CKILState]):
             q0.n_actions,
             tuple(cfg.hidden),
             cfg.activation,
-            [torch.as_tensor(m, dtype=torch.float32) for m, _ in stats_states],
-            [torch.as_tensor(s, dtype=torch.float32) for _, s in stats_states],
+            [torch.as_tensor(m, dtype=torch.float32) for m, _ in norms],
+            [torch.as_tensor(s, dtype=torch.float32) for _, s in norms],
         )
-        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-        return CKILState(net, opt, mlp, runs, per_run, cfg)
+        opt = adam(net.parameters(), lr=cfg.lr)
+        points = None
+        if stats is not None:
+            points = _BalancePoints(stats, cfg.batch_size, cfg.loss_weighting)
+        per_run = [_Run(z, bw) for z, bw in zip(zs, bws, strict=True)]
+        return CKILState(net, opt, mlp, runs, per_run, cfg, points)
 
-    def _selection(
-        self, run: _Run, rng: np.random.Generator, log: TrainingLog, c: CKILConfig
-    ) -> tuple[_TorchStats, np.ndarray, float, int]:
-        """This update's balance points of one run: statistics, their states, the scale of
-        the balance term and the number of conditioning points."""
-        if run.stats is not None and run.full is not None:
-            n_points = run.stats.A.shape[0]
-            if c.batch_size and c.batch_size < n_points:
-                ts, states = _to_torch(
-                    run.stats, np.sort(rng.choice(n_points, c.batch_size, replace=False))
-                )
-                scale = n_points / c.batch_size if c.loss_weighting == "sum" else 1.0
-                return ts, states, scale, run.stats.n_cond
-            return run.full[0], run.full[1], 1.0, run.stats.n_cond
-        z = run.z
-        idx = rng.integers(0, len(z), size=min(int(c.batch_size), len(z)))
-        kde = self._kde(run.bw, c).fit(
-            z.states[idx], z.actions[idx], z.next_states[idx], z.next_actions[idx], z.n_actions
-        )
-        kde.backend = "dense"
-        st = kde.balance_statistics(c.balance_points)
-        if run.first:
-            self._report_pi_star(st, log)
-            log.info.update({"h2": kde.h2_, "h3": kde.h3_})
-            run.first = False
-        ts, states = _to_torch(st)
-        return ts, states, 1.0, st.n_cond
+    def _minibatch_points(self, state: CKILState) -> _BalancePoints:
+        """Minibatch mode: each run's CKDE on ``batch_size`` of its tuples drawn (with
+        replacement, from its numpy generator) for this update; all its balance points."""
+        c, runs = state.cfg, state.runs
+        stats = []
+        for run, rng, log in zip(state.per_run, runs.rngs, runs.logs, strict=True):
+            z = run.z
+            idx = rng.integers(0, len(z), size=min(int(c.batch_size), len(z)))
+            kde = self._kde(run.bw, c).fit(
+                z.states[idx], z.actions[idx], z.next_states[idx], z.next_actions[idx], z.n_actions
+            )
+            kde.backend = "dense"
+            st = kde.balance_statistics(c.balance_points)
+            if run.first:
+                self._report_pi_star(st, log)
+                log.info.update({"h2": kde.h2_, "h3": kde.h3_})
+                run.first = False
+            stats.append(st)
+        return _BalancePoints(stats, 0, c.loss_weighting)
 
     def update(self, state: CKILState, batch: Batch | None, step: int) -> dict[str, Tensor]:
         """One gradient step of every run on its balance points (the engine passes no batch:
         each run draws its own points, in exact mode from its precomputed statistics)."""
-        c, runs = state.cfg, state.runs
-        sel = [
-            self._selection(run, rng, log, c)
-            for run, rng, log in zip(state.per_run, runs.rngs, runs.logs, strict=True)
-        ]
-        u_max = max(s[1].shape[0] for s in sel)
-        x = torch.zeros((len(sel), u_max, state.mlp.obs_dim), dtype=torch.float32)
-        for r, s in enumerate(sel):
-            x[r, : s[1].shape[0]] = torch.as_tensor(s[1], dtype=torch.float32)
+        c = state.cfg
+        points = state.points if state.points is not None else self._minibatch_points(state)
+        x, stats = points.draw(state.runs.generators)
         probs = torch.softmax(state.net(x), dim=-1).double()
-        bals, ents, losses = [], [], []
-        for r, (ts, states, scale, n_cond) in enumerate(sel):
-            bal, ent = balance_loss(
-                probs[r, : states.shape[0]], ts, c.loss_weighting, c.lam, n_cond
-            )
-            bals.append(bal)
-            ents.append(ent)
-            losses.append(scale * bal + ent)
-        loss = torch.stack(losses)
+        bal, ent = balance_loss(probs, stats, c.loss_weighting, c.lam, points.n_cond)
+        loss = points.scale * bal + ent
         state.opt.zero_grad()
         loss.sum().backward()
         state.opt.step()
-        return {"loss": loss, "balance": torch.stack(bals), "entropy_term": torch.stack(ents)}
+        return {"loss": loss, "balance": bal, "entropy_term": ent}
 
     def stages(self, state: CKILState, cfg: CKILConfig) -> Iterator[Stage[CKILState]]:
         yield Stage("train", cfg.steps, self.update)
@@ -568,50 +700,119 @@ def select_bandwidth_scale(config: CKILConfig, data: Transitions) -> tuple[float
     loss family CKIL itself minimises). Returns the best scale (the first, i.e. largest, on
     ties) and the details. Uses no environment; deterministic given ``config.seed``.
     Too little data to split (fewer than 2 tuples with a next action on either side)
-    falls back to the first scale of the grid, and says so."""
+    falls back to the first scale of the grid, and says so.
+
+    The candidate fits train in one batched model (:func:`select_bandwidth_scales`)."""
+    return select_bandwidth_scales(config, [data], [config.seed])[0]
+
+
+@dataclass
+class _Candidate:
+    run: int
+    seed: int
+    z: Transitions
+    norm: tuple[np.ndarray, np.ndarray]
+    bw: dict[str, Any]
+    stats: BalanceStatistics | None = None
+
+
+def select_bandwidth_scales(
+    config: CKILConfig, datasets: Sequence[Transitions], seeds: Sequence[int]
+) -> list[tuple[float, dict[str, Any]]]:
+    """:func:`select_bandwidth_scale` of R runs at once (run r: ``datasets[r]``, seed
+    ``seeds[r]``): the candidate fits of every run and scale train together, in one batched
+    model, each equal to its own fit up to float rounding. A candidate whose statistics
+    fail (e.g. T-hat vanishing everywhere at a tiny scale) scores inf; if the batched
+    training fails, the candidates are refitted one by one so that only the failing ones
+    score inf."""
     grid = sorted({float(v) for v in config.scale_grid}, reverse=True)
-    train, val = validation_split(data, config.validation_fraction, config.seed)
-    q_train = data.select(train).quadruples()
-    info: dict[str, Any] = {
-        "grid": grid,
-        "n_train": int(train.sum()),
-        "n_validation": int(val.sum()),
-        "score": "brier",
-    }
-    if len(q_train) < 2 or val.sum() < 1 or len(data.select(val).quadruples()) < 1:
-        info.update({"chosen": grid[0], "fallback": "too little data to hold any out"})
-        return grid[0], info
-    xs, ys = data.states[val], data.actions[val]
-    onehot = np.eye(data.n_actions)[ys]
-    briers, logliks = [], []
-    # The rule's h1 (e.g. cross-validation of T-hat) for the training part, computed once.
-    base_learner = CKIL(dataclasses.replace(config, bandwidth_scale=1.0))
-    z_train = base_learner.standardized(q_train)[0]
-    n_est = len(z_train) if config.mode == "exact" else min(config.batch_size, len(z_train))
-    base = base_learner._bandwidths(z_train, n_est, 1.0)
-    info["h1_rule"] = base["h1"]
-    for scale in grid:
-        sub = dataclasses.replace(
-            config,
-            bandwidth_scale=1.0,
-            bandwidth_reading="variance",
-            h1=base["h1"] * scale,
-            h2=base["h2"],
-            h3=base["h3"],
-        )
-        try:
-            policy = CKIL(sub).fit(data.select(train)).policy
-        except CkilError as err:  # e.g. T-hat vanishing everywhere at a tiny scale
-            logger.info("ckil: scale %.3g failed on the training split: %s", scale, err)
-            briers.append(math.inf)
-            logliks.append(-math.inf)
+    base_cfg = dataclasses.replace(config, bandwidth_scale=1.0)
+    learner = CKIL(base_cfg)
+    out: list[tuple[float, dict[str, Any]]] = []
+    infos, evals, candidates = [], [], []
+    for r, (data, seed) in enumerate(zip(datasets, seeds, strict=True)):
+        rc = dataclasses.replace(base_cfg, seed=int(seed))
+        train, val = validation_split(data, rc.validation_fraction, rc.seed)
+        q_train = data.select(train).quadruples()
+        info: dict[str, Any] = {
+            "grid": grid,
+            "n_train": int(train.sum()),
+            "n_validation": int(val.sum()),
+            "score": "brier",
+        }
+        infos.append(info)
+        evals.append((data.states[val], data.actions[val]))
+        if len(q_train) < 2 or val.sum() < 1 or len(data.select(val).quadruples()) < 1:
+            info.update({"chosen": grid[0], "fallback": "too little data to hold any out"})
             continue
-        p = np.asarray(policy.action_probabilities(xs), np.float64)
-        briers.append(float(((p - onehot) ** 2).sum(axis=1).mean()))
-        logliks.append(float(np.log(np.maximum(p[np.arange(len(ys)), ys], 1e-12)).mean()))
-    best = int(np.argmin(briers))  # argmin returns the first minimum: the larger scale
-    info.update({"brier": briers, "loglik": logliks, "chosen": grid[best]})
-    logger.info(
-        "ckil: bandwidth scale %.3g chosen on held-out episodes (Brier %s)", grid[best], briers
+        # The rule's h1 (e.g. cross-validation of T-hat) for the training part, computed once.
+        z, mean, std = learner.standardized(q_train, rc)
+        n_est = len(z) if config.mode == "exact" else min(config.batch_size, len(z))
+        base = learner._bandwidths(z, n_est, 1.0, rc)
+        info["h1_rule"] = base["h1"]
+        for scale in grid:
+            bw = {
+                "h1": base["h1"] * scale,
+                "h2": base["h2"],
+                "h3": base["h3"],
+                "scale": 1.0,
+                "source": "h1 option",
+            }
+            candidates.append(_Candidate(r, int(seed), z, (mean, std), bw))
+    ok = []
+    for cand in candidates:
+        try:
+            if config.mode == "exact":
+                cand.stats = learner._exact_stats(cand.z, cand.bw, config, TrainingLog())
+            ok.append(cand)
+        except CkilError as err:
+            logger.info("ckil: scale h1=%.3g failed on the training split: %s", cand.bw["h1"], err)
+    policies: dict[int, MLPPolicy] = {}
+    try:
+        policies = dict(zip(map(id, ok), _fit_candidates(learner, ok, config), strict=True))
+    except CkilError:
+        for cand in ok:  # find which ones fail
+            try:
+                policies[id(cand)] = _fit_candidates(learner, [cand], config)[0]
+            except CkilError as err:
+                logger.info(
+                    "ckil: scale h1=%.3g failed on the training split: %s", cand.bw["h1"], err
+                )
+    for r, info in enumerate(infos):
+        if "fallback" in info:
+            out.append((grid[0], info))
+            continue
+        xs, ys = evals[r]
+        onehot = np.eye(datasets[r].n_actions)[ys]
+        briers, logliks = [], []
+        for cand in (c for c in candidates if c.run == r):
+            policy = policies.get(id(cand))
+            if policy is None:
+                briers.append(math.inf)
+                logliks.append(-math.inf)
+                continue
+            p = np.asarray(policy.action_probabilities(xs), np.float64)
+            briers.append(float(((p - onehot) ** 2).sum(axis=1).mean()))
+            logliks.append(float(np.log(np.maximum(p[np.arange(len(ys)), ys], 1e-12)).mean()))
+        best = int(np.argmin(briers))  # argmin returns the first minimum: the larger scale
+        info.update({"brier": briers, "loglik": logliks, "chosen": grid[best]})
+        logger.info(
+            "ckil: bandwidth scale %.3g chosen on held-out episodes (Brier %s)", grid[best], briers
+        )
+        out.append((grid[best], info))
+    return out
+
+
+def _fit_candidates(learner: CKIL, cands: Sequence[_Candidate], cfg: CKILConfig) -> list[MLPPolicy]:
+    """Train the candidate fits of the scale selection in one batched model."""
+    from ckil.algorithms.engine import run_stages
+
+    if not cands:
+        return []
+    runs = Runs(tuple(c.seed for c in cands))
+    stats = [c.stats for c in cands if c.stats is not None] if cfg.mode == "exact" else None
+    state = learner._state(
+        [c.z for c in cands], [c.norm for c in cands], [c.bw for c in cands], stats, cfg, runs
     )
-    return grid[best], info
+    run_stages(learner.name, learner.stages(state, cfg), state, runs, log_every=cfg.log_every)
+    return learner.policies(state, cfg)

@@ -72,7 +72,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ckil.algorithms.base import Learner, RunConfig, obs_stats, option
-from ckil.algorithms.engine import Batch, RunData, Runs, Stage
+from ckil.algorithms.engine import Batch, RunData, Runs, Stage, adam
 from ckil.data.transitions import Transitions
 from ckil.errors import DivergenceError
 from ckil.policies import MLPPolicy, build_mlp
@@ -265,12 +265,12 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
         done = torch.as_tensor(t.terminated, dtype=torch.float32)
         (feat,) = runs.build(lambda: _FeatureNet(d, k))
         rows = RunData.stack([{"i": torch.arange(len(t))}])
-        opt = torch.optim.Adam(feat.parameters(), lr=cfg.pretrain_lr)
+        opt = adam(feat.parameters(), lr=cfg.pretrain_lr)
         return DSFNState(cfg, runs, rows, mean, std, s, s2, a, done, feat, opt, k, trans=t)
 
     def _new_td(self, state: DSFNState, out: int, hidden: tuple[int, ...], lr: float) -> _TD:
         (net,) = state.runs.build(lambda: build_mlp(state.s.shape[1], out, hidden, "elu"))
-        return _TD(net, copy.deepcopy(net), torch.optim.Adam(net.parameters(), lr=lr))
+        return _TD(net, copy.deepcopy(net), adam(net.parameters(), lr=lr))
 
     # ------------------------------------------------------------------ updates
     def update(self, state: DSFNState, batch: Batch | None, step: int) -> dict[str, Tensor]:

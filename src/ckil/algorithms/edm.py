@@ -67,7 +67,7 @@ import torch
 from torch import Tensor
 
 from ckil.algorithms.base import Learner, MLPConfig, TrainConfig, option
-from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP, adam
 from ckil.data.transitions import Transitions
 from ckil.policies import MLPPolicy
 
@@ -169,7 +169,7 @@ class EDM(Learner[EDMConfig, EDMState]):
 
     def init_state(self, data: Sequence[Transitions], cfg: EDMConfig, runs: Runs) -> EDMState:
         mlp = MLPRuns.build(data, cfg, runs)
-        opt = torch.optim.Adam(mlp.net.parameters(), lr=cfg.lr)
+        opt = adam(mlp.net.parameters(), lr=cfg.lr)
         # Network-input coordinates throughout: SGLD samples and the buffer live there.
         rows = RunData.stack(
             [

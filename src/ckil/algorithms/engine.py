@@ -29,7 +29,7 @@ many.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
@@ -48,6 +48,7 @@ __all__ = [
     "Runs",
     "StackedMLP",
     "Stage",
+    "adam",
     "run_stage",
     "wmean",
 ]
@@ -148,6 +149,13 @@ class RunData:
             return {k: v[0][idx[0]][None] for k, v in self.tensors.items()}
         runs = torch.arange(idx.shape[0])[:, None]
         return {k: v[runs, idx] for k, v in self.tensors.items()}
+
+
+def adam(params: Iterable[Tensor], lr: float) -> torch.optim.Adam:
+    """The Adam every learner uses: torch's multi-tensor (``foreach``) implementation, which
+    gives bitwise the same parameters as the default per-tensor loop on CPU
+    (``tests/algorithms/test_engine.py``) at less Python cost per step."""
+    return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
 def wmean(x: Tensor) -> Tensor:

@@ -63,7 +63,7 @@ import torch
 from torch import Tensor
 
 from ckil.algorithms.base import Learner, MLPConfig, TrainConfig, option
-from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP, transition_rows
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP, adam, transition_rows
 from ckil.data.transitions import Transitions
 from ckil.policies import MLPPolicy
 
@@ -150,7 +150,7 @@ class IQLearn(Learner[IQLearnConfig, IQLearnState]):
         self, data: Sequence[Transitions], cfg: IQLearnConfig, runs: Runs
     ) -> IQLearnState:
         mlp = MLPRuns.build(data, cfg, runs, temperature=cfg.alpha)
-        opt = torch.optim.Adam(mlp.net.parameters(), lr=cfg.lr)
+        opt = adam(mlp.net.parameters(), lr=cfg.lr)
         return IQLearnState(mlp.net, opt, transition_rows(data, mlp), mlp, cfg)
 
     def limits(self, cfg: IQLearnConfig) -> dict[str, float]:

@@ -44,7 +44,7 @@ import torch
 from torch import Tensor
 
 from ckil.algorithms.base import Learner, MLPConfig, TrainConfig, option
-from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP, transition_rows
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP, adam, transition_rows
 from ckil.data.transitions import Transitions
 from ckil.policies import MLPPolicy
 
@@ -124,7 +124,7 @@ class RCAL(Learner[RCALConfig, RCALState]):
 
     def init_state(self, data: Sequence[Transitions], cfg: RCALConfig, runs: Runs) -> RCALState:
         mlp = MLPRuns.build(data, cfg, runs)
-        opt = torch.optim.Adam(mlp.net.parameters(), lr=cfg.lr)
+        opt = adam(mlp.net.parameters(), lr=cfg.lr)
         return RCALState(mlp.net, opt, transition_rows(data, mlp), mlp, cfg)
 
     def limits(self, cfg: RCALConfig) -> dict[str, float]:

@@ -79,7 +79,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ckil.algorithms.base import Learner, RunConfig, option
-from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP
+from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP, adam
 from ckil.data.transitions import Transitions
 from ckil.policies import MLPPolicy, build_mlp
 
@@ -247,8 +247,8 @@ class ValueDICE(Learner[ValueDICEConfig, ValueDICEState]):
         return ValueDICEState(
             actor,
             nu,
-            torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr),
-            torch.optim.Adam(nu.parameters(), lr=cfg.nu_lr),
+            adam(actor.parameters(), lr=cfg.actor_lr),
+            adam(nu.parameters(), lr=cfg.nu_lr),
             rows,
             mlp,
             runs,
