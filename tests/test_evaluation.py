@@ -1,5 +1,7 @@
 """Vectorised evaluation: agrees with the sequential loop, independent of n_envs, seeded."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -105,8 +107,105 @@ def test_worker_processes_change_speed_not_numbers():
     from ckil.experts import get_expert
 
     expert = get_expert("heuristic", "MountainCar-v0")
-    one = rollout("MountainCar-v0", expert, 6, 3, epsilon=0.3, record=True)
-    two = rollout("MountainCar-v0", expert, 6, 3, epsilon=0.3, record=True, n_workers=2, n_envs=2)
+    # 7 episodes on 3 workers: blocks of unequal size (2, 2, 3) still cover every episode.
+    one = rollout("MountainCar-v0", expert, 7, 3, epsilon=0.3, record=True)
+    two = rollout("MountainCar-v0", expert, 7, 3, epsilon=0.3, record=True, n_workers=3, n_envs=2)
+    assert len(two[0]) == len(two[2]) == 7
     np.testing.assert_array_equal(one[0], two[0])
     for a, b in zip(one[2], two[2]):
         np.testing.assert_array_equal(a["actions"], b["actions"])
+
+
+def test_eval_result_to_dict_by_hand():
+    r = EvalResult("CartPole-v1", "normal", 7, np.array([1.0, 3.0]), np.array([10, 30]))
+    d = r.to_dict()
+    assert d == {
+        "env_id": "CartPole-v1",
+        "variant": "normal",
+        "seed": 7,
+        "returns": [1.0, 3.0],
+        "lengths": [10, 30],
+        "extra": {},
+        "mean": 2.0,
+        "std": 1.0,
+        "n_episodes": 2,
+    }
+    assert [type(x) for x in d["returns"] + d["lengths"]] == [float, float, int, int]
+    assert json.loads(json.dumps(d)) == d
+
+
+def test_random_return_is_a_seeded_uniformly_random_rollout():
+    r = random_return("cartpole", 6, seed=42)
+    ret, ln, _ = rollout("CartPole-v1", RandomPolicy(2), 6, 42, deterministic=False)
+    assert (r.env_id, r.variant, r.seed) == ("CartPole-v1", "normal", 42)
+    np.testing.assert_array_equal(r.returns, ret)
+    np.testing.assert_array_equal(r.lengths, ln)
+    # Defaults: 100 episodes from seed 10,000, the evaluation seeds.
+    d = random_return("CartPole-v1")
+    ret, ln, _ = rollout("CartPole-v1", RandomPolicy(2), 100, 10_000, deterministic=False)
+    assert d.seed == 10_000 and d.n_episodes == 100
+    np.testing.assert_array_equal(d.returns, ret)
+    # The variant reaches the environment.
+    shifted = random_return("LunarLander-v3", 3, seed=0, variant="start_shift")
+    normal = random_return("LunarLander-v3", 3, seed=0)
+    assert shifted.variant == "start_shift"
+    assert not np.array_equal(shifted.returns, normal.returns)
+
+
+def test_evaluate_sequential_defaults():
+    pol = get_expert("heuristic", "Acrobot-v1")
+    r = evaluate_sequential(pol, "Acrobot-v1", 2)
+    assert r.seed == 10_000 and r.lengths.dtype == np.int64
+    np.testing.assert_array_equal(r.returns, evaluate(pol, "Acrobot-v1", 2, seed=10_000).returns)
+
+
+def test_worker_processes_return_lengths_no_traces_and_watch_their_parent(monkeypatch, tmp_path):
+    """Rollout workers install ckil's exit-with-parent watchdog (the initializer), return the
+    episode lengths, and no traces unless asked to record."""
+    import ckil.workers
+
+    def mark(parent=None):
+        (tmp_path / str(__import__("os").getpid())).touch()
+
+    monkeypatch.setattr(ckil.workers, "exit_with_parent", mark)  # forked workers inherit it
+    pol = get_expert("heuristic", "Acrobot-v1")
+    ret, ln, traces = rollout("Acrobot-v1", pol, 4, 0, n_workers=2, n_envs=2)
+    one = rollout("Acrobot-v1", pol, 4, 0, n_envs=2)
+    assert traces is None and len(list(tmp_path.iterdir())) == 2
+    np.testing.assert_array_equal(ret, one[0])
+    np.testing.assert_array_equal(ln, one[1])
+
+
+@pytest.mark.parametrize("n_workers", [1, 2])
+def test_progress_bar_counts_episodes_only_when_asked(monkeypatch, capsys, n_workers):
+    import ckil.progress
+
+    bars = []
+    real = ckil.progress.progress_bar
+
+    class Recorder:
+        def __init__(self, **kw):
+            self.kw, self.count, self.closed = kw, 0, False
+            bars.append(self)
+
+        def update(self, k):
+            self.count += k
+
+        def close(self):
+            self.closed = True
+
+    monkeypatch.setattr(ckil.progress, "progress_bar", lambda **kw: Recorder(**kw))
+    pol = RandomPolicy(2)
+    rollout("CartPole-v1", pol, 3, 0, deterministic=False, n_workers=n_workers, progress=True)
+    rollout("CartPole-v1", pol, 3, 0, deterministic=False, n_workers=n_workers, desc="probe")
+    on, off = bars[0], bars[-1]  # (workers run their own, disabled, bars: not recorded)
+    assert on.kw == {"total": 3, "desc": "rollout", "disable": False, "unit": "ep"}
+    assert off.kw == {"total": 3, "desc": "probe", "disable": True, "unit": "ep"}
+    assert on.count == off.count == 3 and on.closed and off.closed
+    # The real bar writes to stderr only when asked.
+    monkeypatch.delenv("CKIL_NO_PROGRESS", raising=False)
+    monkeypatch.setattr(ckil.progress, "progress_bar", real)
+    rollout("CartPole-v1", pol, 3, 0, deterministic=False, n_workers=n_workers)
+    assert capsys.readouterr().err == ""
+    rollout("CartPole-v1", pol, 3, 0, deterministic=False, n_workers=n_workers, progress=True)
+    assert "rollout:   0%|" in capsys.readouterr().err

@@ -18,6 +18,7 @@ directly also skips the vector env's per-step info merging.
 from __future__ import annotations
 
 import itertools
+import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -245,9 +246,12 @@ def _init_rollout_worker() -> None:
 def _rollout_worker(
     args: tuple[Any, ...],
 ) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]] | None]:
-    import torch
-
-    torch.set_num_threads(1)
+    # One torch thread per worker. A forked worker shares the parent's modules: a policy that
+    # uses torch has loaded it there, and importing torch only to pin its threads would cost
+    # every worker seconds (measured ~10 s each under load) for a policy that never calls it.
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
     env_id, count, seed, offset, kwargs = args
     return rollout(env_id, _FORK_POLICY, count, seed, episode_offset=offset, **kwargs)
 
