@@ -1,6 +1,6 @@
 """Budget curves from one long run per cell, read at snapshots (issue 12, item 3).
 
-    OMP_NUM_THREADS=1 python benchmarks/convergence_snapshots.py CONFIG.toml RESULTS.jsonl
+    OMP_NUM_THREADS=1 python benchmarks/convergence_snapshots.py CONFIG.toml RESULTS.jsonl [--algos A,B]
 
 A budget sweep (``ablation`` on ``steps``) trains one run per budget. For a learner whose
 training has no schedule that depends on the total number of updates, the policy after k
@@ -98,11 +98,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config")
     ap.add_argument("results")
+    ap.add_argument("--algos", default="", help="only these algorithms (comma-separated)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     log = logging.getLogger("convergence_snapshots")
     cfg = load_config(args.config)
-    specs = [s for s in expand_runs(cfg) if s.algo in SNAPSHOT_ALGOS]
+    only = {a for a in args.algos.split(",") if a}
+    specs = [
+        s for s in expand_runs(cfg) if s.algo in SNAPSHOT_ALGOS and (not only or s.algo in only)
+    ]
     if any(s.ablation is None or s.ablation["param"] != "steps" for s in specs):
         raise SystemExit("every run of the config must be an ablation on 'steps'")
     cells: dict[str, list[RunSpec]] = {}
