@@ -21,3 +21,29 @@ def test_experiment_times_sum_worker_seconds_and_order_by_first_row():
         "| a | 1 | 2 | 1 | 2.0 | 2026-12-13T10:00:09+0000 | 2026-12-13T10:00:09+0000 |",
     ]
     assert _experiment_times([{"experiment": "c"}]) == []
+
+
+def test_source_hash_is_stable_and_follows_the_source(tmp_path, monkeypatch):
+    import ckil
+    from ckil.bench import runner
+
+    h = runner.source_hash()
+    assert len(h) == 12 and h == runner.source_hash()
+    assert runner.versions()["ckil_source"] == h
+    # A copy of the package with one byte changed hashes differently.
+    import shutil
+    from pathlib import Path
+
+    src = Path(ckil.__file__).parent
+    dst = tmp_path / "ckil"
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(ckil, "__file__", str(dst / "__init__.py"))
+    runner.source_hash.cache_clear()
+    try:
+        assert runner.source_hash() == h
+        f = dst / "bench" / "stats.py"
+        f.write_text(f.read_text() + "\n# edited\n")
+        runner.source_hash.cache_clear()
+        assert runner.source_hash() != h
+    finally:
+        runner.source_hash.cache_clear()

@@ -532,6 +532,15 @@ def _versions_section(ctx: ReportContext) -> list[str]:
             vers[k].add(v)
     lines = ["## Versions", "", "| package | version(s) |", "|---|---|"]
     lines += [f"| {k} | {', '.join(sorted(v))} |" for k, v in sorted(vers.items())]
+    sources = {(r.get("versions") or {}).get("ckil_source") for r in ctx.latest}
+    sources.discard(None)
+    if len(sources) > 1:
+        lines += [
+            "",
+            f"The runs come from {len(sources)} versions of ckil's source (`ckil_source`, a "
+            "hash of its files): a sweep resumed after the code changed. Runs whose "
+            "hyperparameters changed were retrained; others were kept as they were trained.",
+        ]
     return [*lines, ""]
 
 

@@ -25,6 +25,8 @@ row's ``metrics`` table. The runner itself knows no environment.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import logging
 import os
 import platform
@@ -50,13 +52,35 @@ logger = logging.getLogger("ckil.bench")
 
 
 # ------------------------------------------------------------------------- helpers
+@functools.cache
+def source_hash() -> str:
+    """The first 12 hex digits of a SHA-256 over ckil's own source files (their paths
+    relative to the package and their bytes, in sorted order): which code produced a row,
+    also where ``ckil.__version__`` did not change between two edits (a run that spans
+    sessions, an editable install)."""
+    import ckil
+
+    root = Path(ckil.__file__).parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*")):
+        if f.is_file() and f.suffix in (".py", ".toml", ".json") and "__pycache__" not in f.parts:
+            h.update(f.relative_to(root).as_posix().encode() + b"\0")
+            h.update(f.read_bytes() + b"\0")
+    return h.hexdigest()[:12]
+
+
 def versions() -> dict[str, str]:
-    """ckil, Python and library versions of this process."""
+    """ckil (its version and :func:`source_hash`), Python and library versions of this
+    process."""
     from importlib import metadata
 
     import ckil
 
-    out = {"ckil": ckil.__version__, "python": platform.python_version()}
+    out = {
+        "ckil": ckil.__version__,
+        "ckil_source": source_hash(),
+        "python": platform.python_version(),
+    }
     for pkg in ("torch", "numpy", "gymnasium", "scipy", "box2d", "stable-baselines3", "ray"):
         try:
             out[pkg] = metadata.version(pkg)
