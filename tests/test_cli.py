@@ -381,3 +381,37 @@ def test_train_paper_preset_takes_table1_h1_from_the_data(tmp_path, capsys, demo
     assert res["config"]["h1"] == paper_h1("CartPole-v1", 2)
     res = json.loads(run_ok(capsys, *args, "--h1", "0.3", "--out", str(tmp_path / "b.safetensors")))
     assert res["config"]["h1"] == 0.3
+
+
+def test_train_checkpoint_resumes_and_refuses_another_training(tmp_path, capsys, demo_file):
+    from ckil.algorithms import make_learner
+    from ckil.data import load_dataset
+    from ckil.policies import load_policy
+
+    def killed(event):  # stands for the process being killed after its checkpoint at 20
+        if event.step >= 20:
+            raise KeyboardInterrupt
+
+    ckpt = tmp_path / "bc.ckpt"
+    plain, resumed = tmp_path / "plain.safetensors", tmp_path / "resumed.safetensors"
+    base = ["train", "--algo", "bc", "--data", str(demo_file), "--steps", "40", "--seed", "3"]
+    run_ok(capsys, *base, "--out", str(plain))
+    # a checkpoint left by a killed `ckil train` (after 20 of its 40 updates)
+    with pytest.raises(KeyboardInterrupt):
+        make_learner("bc", steps=40, seed=3).fit(
+            load_dataset(demo_file),
+            checkpoint=ckpt,
+            checkpoint_every=20,
+            callbacks=[killed],
+        )
+    assert ckpt.exists()
+    other = run_error(
+        capsys, *base, "--lr", "0.01", "--out", str(resumed), "--checkpoint", str(ckpt)
+    )
+    assert "checkpoint of another training" in other
+    run_ok(capsys, *base, "--out", str(resumed), "--checkpoint", str(ckpt))
+    assert not ckpt.exists()  # removed once the policy is written
+    s = load_dataset(demo_file).all_states_actions()[0]
+    np.testing.assert_array_equal(
+        load_policy(resumed).action_probabilities(s), load_policy(plain).action_probabilities(s)
+    )

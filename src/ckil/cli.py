@@ -207,6 +207,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_output(args.out, inputs=inputs, what="--out")
     if args.log:
         check_output(args.log, inputs=[*inputs, args.out], what="--log")
+    if args.checkpoint:
+        check_output(args.checkpoint, inputs=[*inputs, args.out, args.log], what="--checkpoint")
     ds = load_dataset(args.data)
     _check_dataset_env(ds)
     overrides: dict[str, Any] = {}
@@ -228,10 +230,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         logging.getLogger("ckil.cli").info(
             "bandwidth 'paper': h1 = %g (Table 1, %s, tau = %d)", h1, ds.env_id, len(ds.episodes)
         )
-    result = learner.fit(_training_data(args, ds), progress=not args.no_progress)
+    result = learner.fit(
+        _training_data(args, ds),
+        progress=not args.no_progress,
+        checkpoint=args.checkpoint,
+        checkpoint_every=args.checkpoint_every,
+    )
     path = result.policy.save(args.out)
     if args.log:
         atomic_write_text(args.log, json.dumps(result.log.to_dict(), default=json_default))
+    if args.checkpoint:  # the policy is written: the checkpoint has served its purpose
+        Path(args.checkpoint).unlink(missing_ok=True)
     last = result.log.last()
     terms = ", ".join(f"{k}={v:.4g}" for k, v in last.items() if k != "step")
     text = f"trained {learner.name} on {ds.n_steps} steps in {result.wall_time_s:.1f}s -> {path}\nfinal log: {terms}"
@@ -425,6 +434,18 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         t.add_argument("--offset", default="0", help="subsampling offset: an integer or 'random'")
         t.add_argument("--seed-offset", type=_SEED, default=0, help="seed for --offset random")
         t.add_argument("--log", default=None, help="write the training log (JSON) here")
+        t.add_argument(
+            "--checkpoint",
+            default=None,
+            help="save the training here every --checkpoint-every updates; if the file "
+            "exists, resume from it (removed once the policy is written)",
+        )
+        t.add_argument(
+            "--checkpoint-every",
+            type=_POSITIVE,
+            default=1000,
+            help="updates between checkpoints (with --checkpoint)",
+        )
         algo = _scan_flag(argv, "--algo")
         fields: list[str] = []
         if algo:

@@ -34,3 +34,8 @@ class OutputError(CkilError, OSError):
 
 class LockError(CkilError, RuntimeError):
     """Another process holds the lock on a results file."""
+
+
+class CheckpointError(CkilError, ValueError):
+    """A training checkpoint belongs to another training (other data, config or seeds), does
+    not fit the state being resumed, or the learner cannot be checkpointed."""

@@ -31,9 +31,11 @@ import contextlib
 import dataclasses
 import importlib
 import math
+import os
 import time
 from collections.abc import Hashable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Generic, TypeVar
 
 import numpy as np
@@ -45,6 +47,7 @@ from ckil.errors import CkilError, ConfigError, DataError
 if TYPE_CHECKING:
     from torch import Tensor
 
+    from ckil.algorithms.checkpoint import Checkpoint
     from ckil.algorithms.engine import Batch, Callback, Runs, Stage
     from ckil.policies import MLPPolicy, TabularPolicy
 
@@ -306,6 +309,10 @@ class Learner(Generic[C, S]):
     batchable: ClassVar[bool] = False
     #: how divergence errors name the bounded terms of :meth:`limits`
     labels: ClassVar[Mapping[str, str]] = {}
+    #: whether a fit can save checkpoints and resume from them
+    #: (:mod:`ckil.algorithms.checkpoint`); if not, why not
+    checkpointable: ClassVar[bool] = True
+    not_checkpointable_reason: ClassVar[str] = ""
 
     def __init__(self, config: C | Mapping[str, Any] | None = None, **overrides: Any) -> None:
         self.config: C = build_config(self.Config, config, overrides, self.name)
@@ -364,11 +371,19 @@ class Learner(Generic[C, S]):
         *,
         progress: bool = False,
         callbacks: Sequence[Callback] = (),
+        checkpoint: str | os.PathLike[str] | None = None,
+        checkpoint_every: int = 1000,
     ) -> FitResult:
-        """Validate the config and data, train, and return a :class:`FitResult`."""
+        """Validate the config and data, train, and return a :class:`FitResult`.
+
+        ``checkpoint``: a file the training saves itself to every ``checkpoint_every``
+        updates and when it ends; if the file exists, the fit resumes from it (and gives the
+        result of an uninterrupted fit). A checkpoint of other data, config or seed is
+        refused (:mod:`ckil.algorithms.checkpoint`)."""
         cfg = validate_config(self.config, self.name)
         trans = self._checked(data)
-        result = self._train([trans], [cfg.seed], cfg, progress, callbacks)[0]
+        ckpt = self._checkpoint(checkpoint, checkpoint_every, cfg, [trans], [cfg.seed])
+        result = self._train([trans], [cfg.seed], cfg, progress, callbacks, ckpt)[0]
         self.policy_, self.log_ = result.policy, result.log
         return result
 
@@ -379,13 +394,17 @@ class Learner(Generic[C, S]):
         *,
         progress: bool = False,
         callbacks: Sequence[Callback] = (),
+        checkpoint: str | os.PathLike[str] | None = None,
+        checkpoint_every: int = 1000,
     ) -> list[FitResult]:
         """Fit run r on ``datasets[r]`` with seed ``seeds[r]`` (default ``config.seed + r``).
 
         A ``batchable`` learner trains runs that agree on :meth:`group_key` in one batched
         model; each result equals ``fit`` with that seed up to float rounding, and its
         ``wall_time_s`` is the group's wall time divided by the group size. Other learners
-        fit the runs one after another.
+        fit the runs one after another. ``checkpoint`` as in :meth:`fit`, for the whole
+        call: with more than one batched model (or unbatched runs), model g (run r) uses
+        the file with ``.g<g>`` (``.r<r>``) before its suffix.
         """
         cfg = validate_config(self.config, self.name)
         data = [self._checked(d) for d in datasets]
@@ -398,15 +417,27 @@ class Learner(Generic[C, S]):
         if not self.batchable:
             for r, (d, s) in enumerate(zip(data, seeds, strict=True)):
                 one = build_config(self.Config, cfg, {"seed": s}, self.name)
-                out[r] = type(self)(one).fit(d, progress=progress, callbacks=callbacks)
+                out[r] = type(self)(one).fit(
+                    d,
+                    progress=progress,
+                    callbacks=callbacks,
+                    checkpoint=_part(checkpoint, f"r{r}", len(data)),
+                    checkpoint_every=checkpoint_every,
+                )
             return [r for r in out if r is not None]
         groups: dict[Hashable, list[int]] = {}
         for r, d in enumerate(data):
             groups.setdefault(self.group_key(d, cfg), []).append(r)
-        for members in groups.values():
-            results = self._train(
-                [data[r] for r in members], [seeds[r] for r in members], cfg, progress, callbacks
+        for g, members in enumerate(groups.values()):
+            part_data, part_seeds = [data[r] for r in members], [seeds[r] for r in members]
+            ckpt = self._checkpoint(
+                _part(checkpoint, f"g{g}", len(groups)),
+                checkpoint_every,
+                cfg,
+                part_data,
+                part_seeds,
             )
+            results = self._train(part_data, part_seeds, cfg, progress, callbacks, ckpt)
             for r, res in zip(members, results, strict=True):
                 out[r] = res
         return [r for r in out if r is not None]
@@ -417,6 +448,27 @@ class Learner(Generic[C, S]):
             raise DataError(f"{self.name}: the data holds no transitions")
         return trans
 
+    def _checkpoint(
+        self,
+        path: str | os.PathLike[str] | None,
+        every: int,
+        cfg: C,
+        data: Sequence[Transitions],
+        seeds: Sequence[int],
+    ) -> Checkpoint | None:
+        """The checkpoint of a training of ``data`` with ``seeds`` (``None``: none)."""
+        if path is None:
+            return None
+        from ckil.algorithms.checkpoint import Checkpoint, fingerprint
+        from ckil.errors import CheckpointError
+
+        if not self.checkpointable:
+            raise CheckpointError(
+                f"{self.name}: training cannot be checkpointed ({self.not_checkpointable_reason})"
+            )
+        key = fingerprint(self.name, config_to_dict(cfg), seeds, data)
+        return Checkpoint(path, every, key, self.name)
+
     def _train(
         self,
         data: Sequence[Transitions],
@@ -424,14 +476,22 @@ class Learner(Generic[C, S]):
         cfg: C,
         progress: bool,
         callbacks: Sequence[Callback],
+        checkpoint: Checkpoint | None = None,
     ) -> list[FitResult]:
-        """Train the runs together: state, stages, policies (the engine's loop)."""
+        """Train the runs together: state, stages, policies (the engine's loop); resumed
+        from ``checkpoint`` when its file exists."""
         from ckil.algorithms.engine import Runs, run_stages
 
         runs = Runs(tuple(int(s) for s in seeds))
         t0 = time.perf_counter()
+        saved = checkpoint.load() if checkpoint is not None else None
+        prior = saved.elapsed_s if saved is not None else 0.0
         with torch_seed(runs.seeds[0]):
+            if saved is not None:
+                saved.restore_logs(runs)  # init_state may reuse what they record
             state = self.init_state(data, cfg, runs)
+            if saved is not None:
+                saved.restore_state(state, runs)
             run_stages(
                 self.name,
                 self.stages(state, cfg),
@@ -440,9 +500,12 @@ class Learner(Generic[C, S]):
                 log_every=cfg.log_every,
                 progress=progress,
                 callbacks=callbacks,
+                checkpoint=checkpoint,
+                start=saved.position if saved is not None else None,
+                clock=lambda: prior + time.perf_counter() - t0,
             )
             policies = self.policies(state, cfg)
-        wall = (time.perf_counter() - t0) / len(runs)
+        wall = (prior + time.perf_counter() - t0) / len(runs)
         out = []
         for policy, log, seed in zip(policies, runs.logs, runs.seeds, strict=True):
             policy.algo = self.name
@@ -451,6 +514,14 @@ class Learner(Generic[C, S]):
                 log.info["batched_runs"] = len(runs)
             out.append(FitResult(policy, log, wall))
         return out
+
+
+def _part(path: str | os.PathLike[str] | None, tag: str, parts: int) -> Path | None:
+    """The checkpoint file of one part of a :meth:`Learner.fit_many` call."""
+    if path is None:
+        return None
+    p = Path(path)
+    return p if parts == 1 else p.with_name(f"{p.stem}.{tag}{p.suffix}")
 
 
 # --------------------------------------------------------------------------- registry

@@ -534,9 +534,15 @@ class CKIL(Learner[CKILConfig, CKILState]):
             norms.append((mean, std))
         scales = [cfg.bandwidth_scale] * len(zs)
         if cfg.bandwidth_scale == 0 and cfg.h1 is None:
-            for r, (scale, selection) in enumerate(select_bandwidth_scales(cfg, data, runs.seeds)):
-                scales[r] = scale
-                runs.logs[r].info["scale_selection"] = selection
+            done = [log.info.get("scale_selection") for log in runs.logs]
+            if all(isinstance(d, dict) and "chosen" in d for d in done):
+                # a resumed training (its logs restored from a checkpoint): chosen before
+                scales = [float(d["chosen"]) for d in done if isinstance(d, dict)]
+            else:
+                chosen = select_bandwidth_scales(cfg, data, runs.seeds)
+                for r, (scale, selection) in enumerate(chosen):
+                    scales[r] = scale
+                    runs.logs[r].info["scale_selection"] = selection
         bws = []
         for r, z in enumerate(zs):
             rc = dataclasses.replace(cfg, seed=runs.seeds[r])  # this run's seed

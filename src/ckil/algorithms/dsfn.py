@@ -242,6 +242,11 @@ class DSFNState:
 class DSFN(Learner[DSFNConfig, DSFNState]):
     name = "dsfn"
     Config = DSFNConfig
+    checkpointable = False
+    not_checkpointable_reason = (
+        "its max-margin loop computes between stages from what the previous stage trained, "
+        "and that computation is not part of a saved state; train it without a checkpoint"
+    )
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         "paper": {
             "rounds": 10,

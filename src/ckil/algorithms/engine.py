@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import numpy as np
 import torch
@@ -39,6 +39,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ckil.errors import DivergenceError
+
+if TYPE_CHECKING:
+    from ckil.algorithms.checkpoint import Checkpoint, Position
 
 __all__ = [
     "Batch",
@@ -401,15 +404,20 @@ def run_stage(
     log_every: int,
     progress: bool = False,
     callbacks: Sequence[Callback] = (),
+    first: int = 0,
+    save: Callable[[int], None] | None = None,
+    save_every: int = 0,
 ) -> None:
-    """Train one stage (see the module docstring)."""
+    """Train one stage (see the module docstring), from update ``first`` on (a resumed
+    stage); ``save(t)`` is called after every ``save_every``-th update, with the number of
+    updates done."""
     from ckil.progress import progress_bar
 
     n = stage.steps
     desc = f"{algo} {stage.name}" + (f" ({len(runs)} runs)" if len(runs) > 1 else "")
-    bar = progress_bar(total=n, desc=desc, disable=not progress, unit="upd")
+    bar = progress_bar(total=n, desc=desc, disable=not progress, unit="upd", initial=first)
     try:
-        for t in range(n):
+        for t in range(first, n):
             batch = (
                 stage.data.sample(runs.rngs, stage.batch_size) if stage.data is not None else None
             )
@@ -425,6 +433,8 @@ def run_stage(
                     {k: f"{v:.4g}" for k, v in list(rows[0].items())[:3]}, refresh=False
                 )
             bar.update(1)
+            if save is not None and (t + 1) % save_every == 0 and t + 1 < n:
+                save(t + 1)
     finally:
         bar.close()
 
@@ -466,9 +476,48 @@ def run_stages(
     log_every: int,
     progress: bool = False,
     callbacks: Sequence[Callback] = (),
+    checkpoint: Checkpoint | None = None,
+    start: Position | None = None,
+    clock: Callable[[], float] | None = None,
 ) -> None:
-    """Run a learner's stages in order (the learner's generator may compute between them)."""
-    for stage in stages:
+    """Run a learner's stages in order (the learner's generator may compute between them).
+
+    With a ``checkpoint`` (:mod:`ckil.algorithms.checkpoint`) the training state is saved
+    every ``checkpoint.every`` updates of a stage and once at the end (``clock()``: the
+    training time so far, recorded in it). ``start``: the position a resumed training
+    continues from (stages before it are not trained again)."""
+    from ckil.algorithms.checkpoint import Position
+    from ckil.errors import CheckpointError
+
+    start = start or Position()
+    last = start
+    for i, stage in enumerate(stages):
+        if i < start.stage:
+            continue
+        if i == start.stage and start.name and stage.name != start.name:
+            raise CheckpointError(
+                f"{algo}: the checkpoint stopped in stage {start.name!r}, but stage {i} of this "
+                f"training is {stage.name!r}"
+            )
+        save = None
+        if checkpoint is not None:
+
+            def save(t: int, i: int = i, name: str = stage.name) -> None:
+                assert checkpoint is not None
+                checkpoint.save(Position(i, name, t), state, runs, clock() if clock else 0.0)
+
         run_stage(
-            algo, stage, state, runs, log_every=log_every, progress=progress, callbacks=callbacks
+            algo,
+            stage,
+            state,
+            runs,
+            log_every=log_every,
+            progress=progress,
+            callbacks=callbacks,
+            first=start.step if i == start.stage else 0,
+            save=save,
+            save_every=checkpoint.every if checkpoint is not None else 0,
         )
+        last = Position(i, stage.name, stage.steps)
+    if checkpoint is not None:
+        checkpoint.save(last, state, runs, clock() if clock else 0.0)
