@@ -24,6 +24,7 @@ row's ``metrics`` table. The runner itself knows no environment.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -46,7 +47,17 @@ from ckil.bench.store import ResultsStore
 from ckil.data.transitions import Transitions
 from ckil.errors import CkilError
 
-__all__ = ["execute_group", "execute_run", "group_runs", "run_sweep", "versions", "worker_threads"]
+__all__ = [
+    "checkpoint_folder",
+    "execute_group",
+    "execute_run",
+    "group_runs",
+    "remove_task_checkpoints",
+    "run_sweep",
+    "task_checkpoint",
+    "versions",
+    "worker_threads",
+]
 
 logger = logging.getLogger("ckil.bench")
 
@@ -118,6 +129,13 @@ def _init_worker(threads: int) -> None:
 
 
 # ------------------------------------------------------------------------- one run
+def checkpoint_folder(results: str | Path) -> Path:
+    """Where a sweep's tasks keep their checkpoints: ``RESULTS.checkpoints/`` next to the
+    results file."""
+    p = Path(results)
+    return p.with_name(p.name + ".checkpoints")
+
+
 def _run_row(spec: RunSpec) -> dict[str, Any]:
     """The fields of a run's row that are known before it runs."""
     return {
@@ -154,21 +172,63 @@ def _failed(row: dict[str, Any], err: BaseException) -> None:
 _RUN_ERRORS = (CkilError, ValueError, RuntimeError, FloatingPointError)
 
 
+#: updates between two checkpoints of a sweep's training (see :func:`task_checkpoint`)
+CHECKPOINT_EVERY = 1000
+
+
+def task_checkpoint(specs: list[RunSpec], directory: str | Path | None) -> Path | None:
+    """The checkpoint file of a task (one run, or the runs of a group trained together) in
+    the sweep's checkpoint folder, ``None`` without one. A killed sweep's rerun finds it
+    (the task's runs are the same), so a long training resumes instead of restarting; the
+    driver removes it when the task's rows land (:func:`remove_task_checkpoints`)."""
+    if directory is None:
+        return None
+    key = (
+        specs[0].run_id
+        if len(specs) == 1
+        else "group-" + stable_hash([s.run_id for s in specs])[:24]
+    )
+    return Path(directory) / f"{key}.safetensors"
+
+
+def remove_task_checkpoints(specs: list[RunSpec], directory: str | Path | None) -> None:
+    """Remove every checkpoint file of a task: its group's and each run's own (a group that
+    fell back to single runs), and ``fit_many``'s per-model parts."""
+    if directory is None or not Path(directory).is_dir():
+        return
+    tasks = [specs] + ([[s] for s in specs] if len(specs) > 1 else [])
+    for t in tasks:
+        path = task_checkpoint(t, directory)
+        assert path is not None
+        for f in path.parent.glob(path.stem + "*"):
+            f.unlink(missing_ok=True)
+
+
+def _fit_kwargs(learner: Learner[Any, Any], path: Path | None) -> dict[str, Any]:
+    if path is None or not learner.checkpointable:
+        return {}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return {"checkpoint": path, "checkpoint_every": CHECKPOINT_EVERY}
+
+
 def execute_run(
     spec: RunSpec,
     *,
     pool: Any = None,
     cache: str | None = None,
     save_policy: bool = True,
+    checkpoints: str | Path | None = None,
 ) -> tuple[dict[str, Any], bytes | None]:
     """Train and evaluate one run; return its results row (without ``policy_path``) and the
-    policy file's bytes. Errors become a ``failed`` row instead of an exception."""
+    policy file's bytes. Errors become a ``failed`` row instead of an exception.
+    ``checkpoints``: the sweep's checkpoint folder (:func:`task_checkpoint`)."""
     row = _run_row(spec)
     blob = None
     t0 = time.perf_counter()
     try:
         prep = _prepare(spec, row, pool, cache)
-        fit = prep.learner.fit(prep.trans)
+        ckpt = task_checkpoint([spec], checkpoints)
+        fit = prep.learner.fit(prep.trans, **_fit_kwargs(prep.learner, ckpt))
         blob = _evaluate_and_save(spec, row, prep, fit, save_policy)
         row["status"] = "ok"
     except _RUN_ERRORS as err:
@@ -184,14 +244,20 @@ def execute_group(
     pool: Any = None,
     cache: str | None = None,
     save_policy: bool = True,
+    checkpoints: str | Path | None = None,
 ) -> list[tuple[dict[str, Any], bytes | None]]:
     """Train the runs of one cell (the same config but the repeat: see :func:`group_runs`)
     in one batched model (``Learner.fit_many``), then evaluate each; one row per run, as
     :func:`execute_run` would give, in the order of ``specs``. A run whose training data or
     config fails, or a batched training that raises, falls back to running every run of the
-    group alone, so that each failure is recorded against its own run."""
+    group alone, so that each failure is recorded against its own run. ``checkpoints``:
+    the sweep's checkpoint folder (:func:`task_checkpoint`)."""
     if len(specs) == 1:
-        return [execute_run(specs[0], pool=pool, cache=cache, save_policy=save_policy)]
+        return [
+            execute_run(
+                specs[0], pool=pool, cache=cache, save_policy=save_policy, checkpoints=checkpoints
+            )
+        ]
     t0 = time.perf_counter()
     rows = [_run_row(s) for s in specs]
     try:
@@ -203,9 +269,13 @@ def execute_group(
         fits = learners[0].fit_many(
             [pr.trans for pr in prepared],
             [int(getattr(lrn.config, "seed", 0)) for lrn in learners],
+            **_fit_kwargs(learners[0], task_checkpoint(specs, checkpoints)),
         )
     except (_Ungroupable, *_RUN_ERRORS):
-        return [execute_run(s, pool=pool, cache=cache, save_policy=save_policy) for s in specs]
+        return [
+            execute_run(s, pool=pool, cache=cache, save_policy=save_policy, checkpoints=checkpoints)
+            for s in specs
+        ]
     train_share = (time.perf_counter() - t0) / len(specs)
     out = []
     for spec, row, prep, fit in zip(specs, rows, prepared, fits, strict=True):
@@ -507,6 +577,9 @@ def _run_sweep(
         bar.update(1)
 
     groups = group_runs(todo, group)
+    # Long trainings checkpoint into a folder next to the results file (local runs only: a
+    # Ray cluster's nodes need not share a file system), removed as each task's rows land.
+    ckpt_dir = None if use_ray else checkpoint_folder(store.path)
     runner = "ray" if use_ray else ("inline" if workers == 1 else "processes")
     threads = 1 if use_ray else worker_threads(workers)
     try:
@@ -522,17 +595,23 @@ def _run_sweep(
             try:
                 for specs in groups:
                     pool = pools[stable_hash([specs[0].env_id, specs[0].pool])]
-                    for row, blob in execute_group(specs, pool=pool, save_policy=cfg.save_policies):
+                    for row, blob in execute_group(
+                        specs, pool=pool, save_policy=cfg.save_policies, checkpoints=ckpt_dir
+                    ):
                         finish(row, blob)
+                    remove_task_checkpoints(specs, ckpt_dir)
             finally:
                 torch.set_num_threads(old)
         else:
-            _run_processes(cfg, groups, workers, threads, cache, finish)
+            _run_processes(cfg, groups, workers, threads, cache, finish, ckpt_dir)
     except KeyboardInterrupt:
         interrupted = True
         raise
     finally:
         bar.close()
+        if ckpt_dir is not None and not interrupted and ckpt_dir.is_dir():
+            with contextlib.suppress(OSError):  # only when empty: nothing else is removed
+                ckpt_dir.rmdir()
         wall = time.time() - t_start
         store.append(
             {
@@ -578,6 +657,7 @@ def _run_processes(
     threads: int,
     cache: str | None,
     finish: Callable[[dict[str, Any], bytes | None], None],
+    checkpoints: Path | None = None,
 ) -> None:
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -588,14 +668,22 @@ def _run_processes(
     )
     try:
         futs = {
-            ex.submit(execute_group, specs, cache=cache, save_policy=cfg.save_policies)
+            ex.submit(
+                execute_group,
+                specs,
+                cache=cache,
+                save_policy=cfg.save_policies,
+                checkpoints=checkpoints,
+            ): specs
             for specs in groups
         }
         while futs:
-            done, futs = wait(futs, return_when=FIRST_COMPLETED)
+            done, _ = wait(futs, return_when=FIRST_COMPLETED)
             for f in done:
+                specs = futs.pop(f)
                 for row, blob in f.result():
                     finish(row, blob)
+                remove_task_checkpoints(specs, checkpoints)
     except BaseException:
         ex.shutdown(wait=False, cancel_futures=True)
         raise

@@ -1,0 +1,81 @@
+"""`ckil bench` checkpoints each task's training next to the results file: a killed sweep's
+rerun resumes a half-trained task instead of restarting it, with the same numbers; the
+checkpoints go once the rows land."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ckil.bench import parse_config, read_rows, run_sweep
+from ckil.bench.config import expand_runs
+from ckil.bench.runner import _prepare, checkpoint_folder, group_runs, task_checkpoint
+
+SWEEP = {
+    "name": "checkpoints",
+    "seed": 0,
+    "repeats": 2,
+    "taus": [1],
+    "eval_episodes": 3,
+    "eval_n_envs": 3,
+    "algorithms": [{"algo": "bc", "overrides": {"steps": 60, "log_every": 10}}],
+    "pool": {"expert": "heuristic", "size": 3},
+    "experiments": [{"name": "figure1", "envs": ["CartPole-v1"]}],
+}
+
+
+class Kill(Exception):
+    pass
+
+
+def _rows(path):
+    return {r["run_id"]: r for r in read_rows(path) if r["type"] == "run"}
+
+
+@pytest.mark.parametrize("grouped", [True, False])
+def test_a_killed_task_resumes_from_its_checkpoint(bench_env, monkeypatch, grouped):
+    from ckil.algorithms import checkpoint as ck
+
+    cfg = parse_config(SWEEP)
+    clean = _rows(run_sweep(cfg, "clean.jsonl", progress=False, group=grouped)["results"])
+    assert not checkpoint_folder("clean.jsonl").exists()  # removed as the rows landed
+
+    # The state a sweep killed half-way through its first task leaves behind.
+    folder = checkpoint_folder(bench_env / "killed.jsonl")
+    specs = group_runs(expand_runs(cfg, []), grouped)[0]
+    prepared = [_prepare(s, {}, None, None) for s in specs]
+
+    def kill(event):
+        if event.step >= 30:
+            raise Kill()
+
+    path = task_checkpoint(specs, folder)
+    folder.mkdir()
+    with pytest.raises(Kill):
+        learner = prepared[0].learner
+        learner.fit_many(
+            [p.trans for p in prepared],
+            [p.learner.config.seed for p in prepared],
+            checkpoint=path,
+            checkpoint_every=20,
+            callbacks=[kill],
+        )
+    assert path.exists()
+
+    loaded = []
+    real_load = ck.Checkpoint.load
+
+    def spy(self):
+        saved = real_load(self)
+        loaded.append(saved is not None and saved.position.step)
+        return saved
+
+    monkeypatch.setattr(ck.Checkpoint, "load", spy)
+    resumed = _rows(run_sweep(cfg, "killed.jsonl", progress=False, group=grouped)["results"])
+    assert 20 in loaded  # the killed task continued from update 20
+    assert not folder.exists()
+    assert resumed.keys() == clean.keys()
+    for rid, row in clean.items():
+        assert resumed[rid]["status"] == row["status"] == "ok"
+        np.testing.assert_array_equal(resumed[rid]["eval"]["returns"], row["eval"]["returns"])
+        assert resumed[rid]["final_log"] == row["final_log"]
