@@ -44,9 +44,10 @@ Defaults and deviations from the reference code
 * State normalisation: observations are standardised with the data's mean and std
   (``normalize_obs``); the reference does not normalise (the ``paper`` preset turns it off).
 * Number of updates: the reference runs 1e5 (CartPole), 2e5 (Acrobot) and 1e6
-  (LunarLander) updates; the default here is 20,000 (docs/results/iq_learn_budget.md has
-  the measurement behind it), and the paper profile sets the reference counts per
-  environment.
+  (LunarLander) updates; the default here is 20,000, where the final return has
+  plateaued on all three environments at τ = 1 and 3 (docs/results/convergence.md: no
+  change from 20k to 40k). The paper profile's ``iq_learn_reference_code`` table holds
+  the reference counts.
 * Critic divergence: besides the non-finite check of every logged term, max |Q| over the
   minibatch (the logged term ``q_max``) is checked at every log point against
   ``max_abs_q``; exceeding it raises :class:`~ckil.errors.DivergenceError` naming the critic
