@@ -98,3 +98,24 @@ def test_kl_to_expert_falls_with_more_trajectories():
     }
     # Better than a uniform policy already from one trajectory, and better still from 15.
     assert kl[15] < kl[1] < empirical_kl(expert, RandomPolicy(3), states)
+
+
+def test_bc_tabular_one_step_by_hand():
+    """From zero logits the summed cross-entropy is N ln A, and one SGD step moves logit
+    (cell, a) by lr (count(cell, a) - count(cell) / A)."""
+    from ckil.algorithms.engine import Runs
+    from ckil.data import to_transitions
+
+    data = to_transitions(collect("MountainCar-v0", "heuristic", 1, seed=0, epsilon=0.05))
+    learner = make_learner("bc_tabular", grid="mountaincar", lr=0.3)
+    state = learner.init_state([data], learner.config, Runs((0,)))
+    stage = next(iter(learner.stages(state, learner.config)))
+    terms = stage.update(state, None, 0)
+    n, k = len(data), 3
+    assert set(terms) == {"loss"}
+    assert terms["loss"].shape == (1,)
+    assert terms["loss"].item() == pytest.approx(n * np.log(k), rel=1e-12)
+    counts = np.zeros((state.grid.n_states, k))
+    np.add.at(counts, (state.grid.index(data.states), data.actions), 1.0)
+    want = 0.3 * (counts - counts.sum(1, keepdims=True) / k)
+    np.testing.assert_allclose(state.logits.detach().numpy(), want, rtol=1e-12, atol=1e-15)

@@ -93,3 +93,32 @@ def test_cli_train(cartpole, tmp_path, capsys):
     assert load_policy(out).config["alpha"] == 0.01
     assert main([*args, "--alpha", "0", "--no-progress"]) == 2
     assert "alpha" in capsys.readouterr().err
+
+
+def test_one_update_returns_the_loss_of_its_batch_per_run(cartpole):
+    """Two runs (different networks) in one state, non-default alpha, gamma and chi2_alpha:
+    ``update`` returns each run's slow-formula terms on its batch, and the largest |Q| over
+    s and s' of that run alone."""
+    from ckil.algorithms.engine import Runs
+    from ckil.data import to_transitions
+
+    learner = make_learner("iq_learn", batch_size=8, alpha=0.5, gamma=0.9, chi2_alpha=2.0)
+    data = to_transitions(cartpole)
+    runs = Runs((0, 1))
+    state = learner.init_state([data, data], learner.config, runs)
+    stage = next(iter(learner.stages(state, learner.config)))
+    batch = stage.data.sample(runs.rngs, 8)
+    with torch.no_grad():
+        for p in state.net.parameters():  # run 0's Q an order of magnitude above run 1's
+            p[0] *= 4.0
+        q, qn = state.net(batch["s"]).tolist(), state.net(batch["s2"]).tolist()
+    terms = stage.update(state, batch, 0)
+    for r in range(2):
+        a, d = batch["a"][r].tolist(), batch["d"][r].tolist()
+        want = slow_iq_loss(q[r], qn[r], a, d, 0.5, 0.9, 2.0)
+        got = [terms[k][r].item() for k in ("loss", "softq_loss", "value_loss", "chi2_loss")]
+        assert got == pytest.approx(want, rel=1e-5, abs=1e-7)
+        assert terms["reward"][r].item() == pytest.approx(-want[1], rel=1e-5, abs=1e-7)
+        big = max(abs(x) for row in q[r] + qn[r] for x in row)
+        assert terms["q_max"][r].item() == pytest.approx(big, rel=1e-6)
+    assert terms["q_max"][0].item() > 5 * terms["q_max"][1].item()

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from ckil.algorithms import make_learner
-from ckil.algorithms.rcal import rcal_loss
+from ckil.algorithms.rcal import next_state_value, rcal_loss
 from ckil.cli import main
 from ckil.data import save_dataset
 from ckil.errors import DivergenceError
@@ -19,12 +19,16 @@ def cartpole():
     return collect("CartPole-v1", "heuristic", 3, seed=0)
 
 
+def rcal_next_value(row, kind):
+    if kind == "logsumexp":
+        return math.log(sum(math.exp(x) for x in row))
+    z = sum(math.exp(x) for x in row)
+    return sum(math.exp(x) / z * x for x in row)
+
+
 def slow_rcal_loss(f, fn, a, d, gamma, lam, kind):
     def V(row):
-        if kind == "logsumexp":
-            return math.log(sum(math.exp(x) for x in row))
-        z = sum(math.exp(x) for x in row)
-        return sum(math.exp(x) / z * x for x in row)
+        return rcal_next_value(row, kind)
 
     n = len(a)
     ce = sum(math.log(sum(math.exp(x) for x in f[i])) - f[i][a[i]] for i in range(n)) / n
@@ -78,3 +82,43 @@ def test_cli_train(cartpole, tmp_path):
     argv = ["train", "--algo", "rcal", "--data", str(data), "--out", str(out), "--steps", "20"]
     assert main([*argv, "--next-value", "softmax_mean", "--no-progress"]) == 0
     assert load_policy(out).config["next_value"] == "softmax_mean"
+
+
+@pytest.mark.parametrize("kind", ["logsumexp", "softmax_mean"])
+def test_one_update_returns_the_loss_of_its_batch_per_run(cartpole, kind):
+    """Two runs (different networks) in one state: ``update`` returns, for
+    each run, the slow formula's terms on that run's batch under the configured V(s'), and
+    the largest |f| over s and s' of that run alone."""
+    from ckil.algorithms.engine import Runs
+    from ckil.data import to_transitions
+
+    learner = make_learner("rcal", next_value=kind, batch_size=8, reward_reg=0.5, gamma=0.9)
+    data = to_transitions(cartpole)
+    runs = Runs((0, 1))
+    state = learner.init_state([data, data], learner.config, runs)
+    stage = next(iter(learner.stages(state, learner.config)))
+    batch = stage.data.sample(runs.rngs, 8)
+    with torch.no_grad():
+        for p in state.net.parameters():  # run 0's logits an order of magnitude above run 1's
+            p[0] *= 4.0
+        f, fn = state.net(batch["s"]).tolist(), state.net(batch["s2"]).tolist()
+    terms = stage.update(state, batch, 0)
+    for r in range(2):
+        a, d = batch["a"][r].tolist(), batch["d"][r].tolist()
+        want = slow_rcal_loss(f[r], fn[r], a, d, 0.9, 0.5, kind)
+        got = [terms[k][r].item() for k in ("loss", "ce", "reward_abs")]
+        assert got == pytest.approx(want, rel=1e-5)
+        v = [rcal_next_value(row, kind) for row in fn[r]]
+        mean_r = sum(f[r][i][a[i]] - 0.9 * (1 - d[i]) * v[i] for i in range(8)) / 8
+        assert terms["reward"][r].item() == pytest.approx(mean_r, rel=1e-5, abs=1e-7)
+        big = max(abs(x) for row in f[r] + fn[r] for x in row)
+        assert terms["logits_max"][r].item() == pytest.approx(big, rel=1e-6)
+    assert terms["logits_max"][0].item() > 5 * terms["logits_max"][1].item()
+
+
+def test_next_state_value_by_hand():
+    x = torch.tensor([[[0.0, math.log(3.0)]]], dtype=torch.float64)  # (R, B, A) = (1, 1, 2)
+    assert next_state_value(x).item() == pytest.approx(math.log(4.0), rel=1e-12)
+    assert next_state_value(x, "softmax_mean").item() == pytest.approx(0.75 * math.log(3.0))
+    with pytest.raises(ValueError, match=r"^unknown next_value 'max'$"):
+        next_state_value(x, "max")
