@@ -252,8 +252,21 @@ def test_config_is_json_serialisable(name):
 #   rcal -82.0/-86.1/-81.0, iq_learn -78.1/-82.5/-73.7, avril -78.5/-78.9/-81.5,
 #   edm -78.6/-80.3/-79.6, valuedice -82.0/-166.2/-83.7, dsfn -111.4/-86.3/-500.0.
 # The pass mark -200 sits between the two. Seed 0 runs in the default suite, seeds 1 and 2
-# with -m slow. DSFN at this budget does not learn at seed 2: that case is a strict xfail
-# (it must keep failing until DSFN is fixed, and then the mark must go).
+# with -m slow. DSFN at seed 2 is a strict xfail (it must keep failing until DSFN is fixed,
+# and then the mark must go). Why (measured 2026-12-13, main c5130b5, load ~8; script and
+# numbers in docs/testing.md): neither the pass mark nor a too-small budget explains it.
+# * It is not the threshold: the score is -500, the floor (the goal is never reached).
+# * DSFN at this budget is a coin flip across seeds: seeds 0..5 give -111.4, -86.3, -500.0,
+#   -500.0, -443.1, -89.8. Its returned DQN policy agrees with the expert's action on 37-87%
+#   of the training states, and the max-margin loop hardly closes in (margin 1.61 -> 1.59
+#   at seed 2; the uniform policy's own distance to mu_E is 1.6-1.9).
+# * More budget does not make seed 2 reliable: 2000 successor-feature and 3000 DQN steps per
+#   round (2 rounds) give -147.8, but DSFN's default budget (5 rounds, ~32,000 updates)
+#   gives -500.0 again (margin 1.84 -> 1.26, agreement 58%).
+# * The cause is the method on expert-only data, not a bug found in the code: the batch DQN
+#   of step 5 sees only the expert's action in each state, so its greedy choice between that
+#   action and the others rests on Q-values no transition ever trained, and the outcome
+#   depends on the initialisation. The seed-0 case passes, but only as weak evidence.
 # The budgets are test budgets, not defaults: IQ-Learn's, AVRIL's and ValueDICE's actor
 # learning rates are raised to 1e-3 so that ~1000 updates suffice.
 ACROBOT_PASS = -200.0
@@ -289,7 +302,12 @@ def acrobot() -> Dataset:
     return data
 
 
-KNOWN_FAILURES = {("dsfn", 2): "measured -500.0: DSFN at the test budget does not learn at seed 2"}
+KNOWN_FAILURES = {
+    ("dsfn", 2): (
+        "measured -500.0: DSFN's batch DQN never sees a non-expert action; across seeds 0..5 "
+        "half the fits fail (see the comment above)"
+    )
+}
 LEARN_CASES = [
     pytest.param(
         name,

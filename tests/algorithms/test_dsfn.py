@@ -82,3 +82,29 @@ def cartpole():
 def test_dsfn_divergence_is_reported(cartpole):
     with pytest.raises(DivergenceError, match="term '"):
         make_learner("dsfn", **{**TINY, "pretrain_lr": 1e25}).fit(cartpole)
+
+
+def test_target_networks_are_copied_every_target_update_steps(cartpole):
+    """Driving the stages by hand: in every TD stage (successor features and DQN) the target
+    network equals the trained one right after updates target_update, 2 target_update, ...
+    and keeps its previous weights after every other update."""
+    from ckil.algorithms.engine import Runs
+    from ckil.data import to_transitions
+
+    learner = make_learner("dsfn", **{**TINY, "rounds": 1, "target_update": 3})
+    cfg, runs = learner.config, Runs((0,))
+    state = learner.init_state([to_transitions(cartpole)], cfg, runs)
+    seen = []
+    for stage in learner.stages(state, cfg):
+        seen.append(stage.name)
+        if stage.name == "features":
+            continue
+        td = state.td
+        for step in range(7):
+            old = [p.detach().clone() for p in td.target.parameters()]
+            stage.update(state, stage.data.sample(runs.rngs, stage.batch_size), step)
+            net, target = list(td.net.parameters()), list(td.target.parameters())
+            copied = all(torch.equal(p, q) for p, q in zip(net, target, strict=True))
+            kept = all(torch.equal(p, q) for p, q in zip(old, target, strict=True))
+            assert (copied, kept) == (((step + 1) % 3 == 0), ((step + 1) % 3 != 0)), step
+    assert seen == ["features", "successor_features_0", "dqn_1", "successor_features_1"]
