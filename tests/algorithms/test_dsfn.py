@@ -108,3 +108,17 @@ def test_target_networks_are_copied_every_target_update_steps(cartpole):
             kept = all(torch.equal(p, q) for p, q in zip(old, target, strict=True))
             assert (copied, kept) == (((step + 1) % 3 == 0), ((step + 1) % 3 != 0)), step
     assert seen == ["features", "successor_features_0", "dqn_1", "successor_features_1"]
+
+
+def test_expert_feature_expectation_three_episodes_by_hand():
+    """Three episodes: one whose first kept step is t = 3 (discounting starts there), one of
+    a single kept step (weight 1), one of three; the mean is over episodes."""
+    phi = np.array([[1.0, 0.0], [0.0, 2.0], [4.0, 1.0], [1.0, 1.0], [0.5, 3.0], [2.0, 0.0]])
+    episode = np.array([2, 0, 0, 1, 2, 2])
+    timestep = np.array([0, 3, 5, 7, 1, 2])
+    g = 0.8
+    ep0 = 2 * phi[1] + 2 * g**2 * phi[2]  # t = 3, 5: gap 2, the last gets the median gap 2
+    ep1 = phi[3]  # one kept step at t = 7: weight 1, discount g^0
+    ep2 = phi[0] + g * phi[4] + g**2 * phi[5]
+    want = (1 - g) * (ep0 + ep1 + ep2) / 3
+    np.testing.assert_allclose(expert_feature_expectation(phi, episode, timestep, g), want)
