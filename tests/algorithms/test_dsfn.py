@@ -122,3 +122,17 @@ def test_expert_feature_expectation_three_episodes_by_hand():
     ep2 = phi[0] + g * phi[4] + g**2 * phi[5]
     want = (1 - g) * (ep0 + ep1 + ep2) / 3
     np.testing.assert_allclose(expert_feature_expectation(phi, episode, timestep, g), want)
+
+
+def test_max_margin_of_two_policies_by_hand():
+    """mu_E - mu_1 = (1, 0), mu_E - mu_2 = (0, 2): the hull's minimum-norm point is
+    lambda = (0.8, 0.2), v* = (0.8, 0.4), so t = sqrt(0.8) and w = v* / t."""
+    mu_e = np.array([1.0, 2.0])
+    w, t, lam = max_margin_weights(mu_e, mu_e - np.array([[1.0, 0.0], [0.0, 2.0]]))
+    np.testing.assert_allclose(lam, [0.8, 0.2], atol=1e-6)
+    assert t == pytest.approx(np.sqrt(0.8), rel=1e-9)
+    np.testing.assert_allclose(w, np.array([0.8, 0.4]) / np.sqrt(0.8), atol=1e-6)
+    # mu_E halfway between the two policies: it is in their hull, the margin is 0.
+    _, t0, lam0 = max_margin_weights(mu_e, mu_e - np.array([[1.0, 1.0], [-1.0, -1.0]]))
+    assert t0 == pytest.approx(0.0, abs=1e-6)
+    np.testing.assert_allclose(lam0, [0.5, 0.5], atol=1e-6)
