@@ -154,8 +154,9 @@ def test_random_return_is_a_seeded_uniformly_random_rollout():
 
 def test_evaluate_sequential_defaults():
     pol = get_expert("heuristic", "Acrobot-v1")
-    r = evaluate_sequential(pol, "Acrobot-v1", 2)
-    assert r.seed == 10_000 and r.lengths.dtype == np.int64
+    r = evaluate_sequential(pol, "acrobot", 2)
+    assert (r.env_id, r.variant, r.seed) == ("Acrobot-v1", "normal", 10_000)
+    assert r.lengths.dtype == np.int64
     np.testing.assert_array_equal(r.returns, evaluate(pol, "Acrobot-v1", 2, seed=10_000).returns)
 
 

@@ -1,6 +1,7 @@
 """Mutation-testing scope and driver (docs/testing.md), around mutmut 3.
 
     python benchmarks/mutation/scope.py run [FILE ...]    # test the scope's unfinished mutants
+    python benchmarks/mutation/scope.py run --recheck [FILE ...]  # rerun the survivors only
     python benchmarks/mutation/scope.py summary           # per-file scores, survivors listed
 
 mutmut mutates every function of the files in pyproject's ``[tool.mutmut] only_mutate``.
@@ -97,6 +98,8 @@ def patterns(files: list[str]) -> list[str]:
 
 
 def run(files: list[str]) -> None:
+    recheck = "--recheck" in files  # after new tests: only the survivors, tested again
+    files = [f for f in files if f != "--recheck"]
     check_config()
     files = files or list(SCOPE)
     unknown = [f for f in files if f not in SCOPE]
@@ -106,7 +109,8 @@ def run(files: list[str]) -> None:
     if any(f not in known for f in files):
         names = patterns(files)  # first run: mutmut generates the mutants, then runs them all
     else:
-        names = [k for f in files for k, v in known[f].items() if v is None]
+        todo = (0,) if recheck else (None,)
+        names = [k for f in files for k, v in known[f].items() if v in todo]
     if not names:
         print("mutation: every in-scope mutant has a verdict")
         return

@@ -136,3 +136,34 @@ def test_max_margin_of_two_policies_by_hand():
     _, t0, lam0 = max_margin_weights(mu_e, mu_e - np.array([[1.0, 1.0], [-1.0, -1.0]]))
     assert t0 == pytest.approx(0.0, abs=1e-6)
     np.testing.assert_allclose(lam0, [0.5, 0.5], atol=1e-6)
+
+
+def test_pretraining_update_returns_its_batch_losses(cartpole):
+    """One feature pre-training update returns the cross-entropy of the policy head and the
+    MSE of the next-state head on its batch (before the step), under their log names."""
+    import torch.nn.functional as F
+
+    from ckil.algorithms.engine import Runs
+    from ckil.data import to_transitions
+
+    learner = make_learner("dsfn", **TINY)
+    cfg, runs = learner.config, Runs((0,))
+    state = learner.init_state([to_transitions(cartpole)], cfg, runs)
+    stage = next(iter(learner.stages(state, cfg)))
+    batch = stage.data.sample(runs.rngs, stage.batch_size)
+    idx = batch["i"][0]
+    with torch.no_grad():
+        h = state.feat.trunk(state.s[idx])
+        ce = F.cross_entropy(state.feat.policy_head(h), state.a[idx]).item()
+        mse = ((state.feat.next_head(h) - state.s2[idx]) ** 2).mean().item()
+    terms = stage.update(state, batch, 0)
+    assert set(terms) == {"pretrain_ce", "pretrain_mse"}
+    assert terms["pretrain_ce"].item() == pytest.approx(ce, rel=1e-6)
+    assert terms["pretrain_mse"].item() == pytest.approx(mse, rel=1e-6)
+
+
+def test_max_margin_is_zero_when_mu_e_is_a_policy_s():
+    mu_e = np.array([1.0, 2.0])
+    w, t, lam = max_margin_weights(mu_e, mu_e[None])
+    assert t == 0.0 and lam.tolist() == [1.0]
+    np.testing.assert_array_equal(w, np.zeros(2))
