@@ -131,9 +131,7 @@ def summary() -> None:
         score = 100 * killed / max(killed + c["survived"], 1)
         print(f"{path:40} {len(codes):7} {killed:6} {c['survived']:8} {other:5}  {score:.1f}%")
         total.update(c)
-        survivors += [
-            k for k, v in codes.items() if status_by_exit_code[v] not in ("killed", "timeout")
-        ]
+        survivors += [k for k, v in codes.items() if status_by_exit_code[v] == "survived"]
     killed = total["killed"] + total["timeout"]
     tested = killed + total["survived"]
     print(f"all: {dict(total)}; killed {killed} of {tested}: {100 * killed / max(tested, 1):.1f}%")
