@@ -79,3 +79,22 @@ def test_the_sample_set_holds_one_absorbing_row_per_terminal():
     assert live[: len(tr)].eq(1).all() and live[len(tr) :].eq(0).all()
     live2 = state.data.tensors["live2"][0, :, 0]
     assert int((live2 == 0).sum()) == 2 * n_term  # the terminals' s' and the absorbing rows' own
+
+
+def test_one_update_logs_its_terms_under_their_names(cartpole):
+    """One update with the defaults returns J (finite), the gradient penalty (>= 0) and the
+    actor's orthogonal regulariser, which equals the slow formula on the weights before the
+    step."""
+    from ckil.algorithms.engine import Runs
+    from ckil.data import to_transitions
+
+    learner = make_learner("valuedice", batch_size=8)
+    cfg, runs = learner.config, Runs((0,))
+    state = learner.init_state([to_transitions(cartpole)], cfg, runs)
+    stage = next(iter(learner.stages(state, cfg)))
+    with torch.no_grad():
+        orth = orthogonal_regularization(state.actor.weights[:-1], cfg.orth_reg).item()
+    terms = stage.update(state, stage.data.sample(runs.rngs, 8), 0)
+    assert set(terms) == {"J", "grad_penalty", "orth_reg"}
+    assert torch.isfinite(terms["J"]).all() and (terms["grad_penalty"] >= 0).all()
+    assert terms["orth_reg"].item() == pytest.approx(orth, rel=1e-6)
