@@ -81,20 +81,30 @@ def test_the_sample_set_holds_one_absorbing_row_per_terminal():
     assert int((live2 == 0).sum()) == 2 * n_term  # the terminals' s' and the absorbing rows' own
 
 
-def test_one_update_logs_its_terms_under_their_names(cartpole):
-    """One update with the defaults returns J (finite), the gradient penalty (>= 0) and the
-    actor's orthogonal regulariser, which equals the slow formula on the weights before the
-    step."""
+@pytest.mark.parametrize(
+    ("options", "penalised"),
+    [
+        ({}, True),
+        ({"grad_penalty": 1.0}, True),
+        ({"grad_penalty": 0.0}, False),
+        ({"grad_penalty_mode": "none"}, False),
+    ],
+)
+def test_one_update_logs_its_terms_under_their_names(cartpole, options, penalised):
+    """One update returns J (finite), the gradient penalty (>= 0) exactly when its mode is
+    ``interpolate`` with a positive coefficient, and the actor's orthogonal regulariser,
+    which equals the slow formula on the weights before the step."""
     from ckil.algorithms.engine import Runs
     from ckil.data import to_transitions
 
-    learner = make_learner("valuedice", batch_size=8)
+    learner = make_learner("valuedice", batch_size=8, **options)
     cfg, runs = learner.config, Runs((0,))
     state = learner.init_state([to_transitions(cartpole)], cfg, runs)
     stage = next(iter(learner.stages(state, cfg)))
     with torch.no_grad():
         orth = orthogonal_regularization(state.actor.weights[:-1], cfg.orth_reg).item()
     terms = stage.update(state, stage.data.sample(runs.rngs, 8), 0)
-    assert set(terms) == {"J", "grad_penalty", "orth_reg"}
-    assert torch.isfinite(terms["J"]).all() and (terms["grad_penalty"] >= 0).all()
+    assert set(terms) == {"J", "orth_reg"} | ({"grad_penalty"} if penalised else set())
+    assert torch.isfinite(terms["J"]).all()
+    assert not penalised or (terms["grad_penalty"] >= 0).all()
     assert terms["orth_reg"].item() == pytest.approx(orth, rel=1e-6)
