@@ -303,12 +303,7 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
         loss = successor_td_loss(
             mu_sa, state.phi_sa[idx], mu_next, pi_next[idx], state.done[idx], c.gamma
         )
-        td.opt.zero_grad()
-        loss.backward()
-        td.opt.step()
-        if (step + 1) % c.target_update == 0:
-            td.target.load_state_dict(td.net.state_dict())
-        return {state.td_name: loss[None]}
+        return self._td_step(state, td, loss, step)
 
     def dqn_update(self, state: DSFNState, batch: Batch | None, step: int) -> dict[str, Tensor]:
         """One batch-DQN step on the implied reward."""
@@ -319,10 +314,15 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
         with torch.no_grad():
             q_next = td.target(state.s2[idx])
         loss = dqn_td_loss(q_sa, reward[idx], q_next, state.done[idx], c.gamma)
+        return self._td_step(state, td, loss, step)
+
+    @staticmethod
+    def _td_step(state: DSFNState, td: _TD, loss: Tensor, step: int) -> dict[str, Tensor]:
+        """The optimiser step of a TD stage and its target sync every ``target_update``."""
         td.opt.zero_grad()
         loss.backward()
         td.opt.step()
-        if (step + 1) % c.target_update == 0:
+        if (step + 1) % state.cfg.target_update == 0:
             td.target.load_state_dict(td.net.state_dict())
         return {state.td_name: loss[None]}
 
