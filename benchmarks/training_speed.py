@@ -15,7 +15,9 @@ iq_learn, avril and ckil; <= 0.5 for edm and valuedice; dsfn is not batched), an
 
 The engine's per-update overhead is measured against a bare PyTorch loop of the same
 network (BC's 2 x 64 ELU MLP, Adam, batch 64, numpy-drawn indices, the loss read only at
-the end), as the ratio of their per-update times (target <= 1.2).
+the end), as the ratio of their per-update times (target <= 1.2): against the loop with
+torch's default Adam (``ratio``) and with the multi-tensor Adam the engine uses
+(``ratio_same_adam``, bitwise the same updates: the engine's own overhead).
 
     OMP_NUM_THREADS=1 python benchmarks/training_speed.py
     python benchmarks/training_speed.py --algos bc,rcal --envs CartPole-v1 --steps-scale 0.1 --json
@@ -77,11 +79,11 @@ def engine_overhead(data: Any, steps: int, repeats: int = 3) -> dict[str, float]
     from ckil.algorithms.base import obs_stats
     from ckil.policies import build_mlp
 
-    def bare() -> float:
+    def bare(foreach: bool | None = None) -> float:
         rng = np.random.default_rng(0)
         torch.manual_seed(0)
         net = build_mlp(data.obs_dim, data.n_actions, (64, 64), "elu")
-        opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+        opt = torch.optim.Adam(net.parameters(), lr=1e-3, foreach=foreach)
         mean, std = obs_stats(data.states)
         s = torch.as_tensor((data.states - mean) / std, dtype=torch.float32)
         a = torch.as_tensor(data.actions)
@@ -102,8 +104,15 @@ def engine_overhead(data: Any, steps: int, repeats: int = 3) -> dict[str, float]
         return (time.perf_counter() - t0) / steps
 
     b = min(bare() for _ in range(repeats))
+    bf = min(bare(foreach=True) for _ in range(repeats))
     e = min(engine() for _ in range(repeats))
-    return {"bare_ms_per_update": 1e3 * b, "engine_ms_per_update": 1e3 * e, "ratio": e / b}
+    return {
+        "bare_ms_per_update": 1e3 * b,
+        "bare_foreach_adam_ms_per_update": 1e3 * bf,
+        "engine_ms_per_update": 1e3 * e,
+        "ratio": e / b,
+        "ratio_same_adam": e / bf,
+    }
 
 
 def main() -> None:
@@ -187,7 +196,9 @@ def main() -> None:
     print(
         f"engine overhead (BC, {args.overhead_steps} updates, best of 3): engine "
         f"{o['engine_ms_per_update']:.3f} ms/update, bare PyTorch loop "
-        f"{o['bare_ms_per_update']:.3f} ms/update, ratio {o['ratio']:.2f}"
+        f"{o['bare_ms_per_update']:.3f} ms/update (ratio {o['ratio']:.2f}), with the "
+        f"engine's foreach Adam {o['bare_foreach_adam_ms_per_update']:.3f} ms/update "
+        f"(ratio {o['ratio_same_adam']:.2f})"
     )
 
 
