@@ -226,7 +226,7 @@ class StackedMLP:
         if x.shape[0] == 1:
             h = x[0]
             for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-                h = F.linear(h, w[0], b[0])
+                h = F.linear(h, w.squeeze(0), b.squeeze(0))  # views: no SelectBackward copies
                 if i < last:
                     h = self._act(h)
             return h[None]
