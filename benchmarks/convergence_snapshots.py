@@ -50,36 +50,59 @@ def fit_snapshots(
     cls = type(learner)
     wanted = sorted({int(k) for k in budgets})
     top = wanted[-1]
-    cfg = build_config(cls.Config, learner.config, {"steps": top}, cls.name)
-    snaps: dict[int, list[FitResult]] = {}
+    cfg = build_config(cls.Config, learner.config, {"seed": int(seeds[0]), "steps": top}, cls.name)
+    snaps: dict[int, list[FitResult | None]] = {k: [None] * len(seeds) for k in wanted}
+    # fit_many batches only the runs that agree on group_key; train each group here, so
+    # that every snapshot knows which runs its batched terms and policies belong to.
+    groups: dict[Any, list[int]] = {}
+    for r, d in enumerate(datasets):
+        groups.setdefault(learner.group_key(d, cfg) if learner.batchable else r, []).append(r)
+    for members in groups.values():
+        _train_group(cls, cfg, [datasets[r] for r in members], members, seeds, snaps, top)
+    out: dict[int, list[FitResult]] = {}
+    for k, fits in snaps.items():
+        if any(f is None for f in fits):  # pragma: no cover - every run reaches every budget
+            raise RuntimeError(f"{cls.name}: no snapshot after {k} updates for some run")
+        out[k] = [f for f in fits if f is not None]
+    return out
+
+
+def _train_group(
+    cls: Any,
+    cfg: Any,
+    datasets: list[Any],
+    members: list[int],
+    seeds: Sequence[int],
+    snaps: dict[int, list[FitResult | None]],
+    top: int,
+) -> None:
+    """One batched group of :func:`fit_snapshots` (runs ``members``): fill ``snaps[k][r]``."""
     t0 = time.perf_counter()
+    group_seeds = [int(seeds[r]) for r in members]
 
     class _Snapshotting(cls):  # type: ignore[valid-type, misc]
         def update(self, state: Any, batch: Any, step: int) -> Any:
             terms = super().update(state, batch, step)
             k = step + 1
-            if k in wanted:
-                wall = (time.perf_counter() - t0) / len(seeds)
-                vals = {
-                    n: v.detach().double().reshape(len(seeds)).tolist() for n, v in terms.items()
-                }
-                out = []
-                for r, (policy, seed) in enumerate(
-                    zip(self.policies(state, cfg), seeds, strict=True)
+            if k in snaps:
+                n = len(members)
+                wall = (time.perf_counter() - t0) / n
+                vals = {name: v.detach().double().reshape(n).tolist() for name, v in terms.items()}
+                policies = self.policies(state, cfg)
+                for i, (r, policy, seed) in enumerate(
+                    zip(members, policies, group_seeds, strict=True)
                 ):
                     policy.algo = cls.name
                     policy.config = config_to_dict(
-                        build_config(cls.Config, cfg, {"seed": int(seed), "steps": k}, cls.name)
+                        build_config(cls.Config, cfg, {"seed": seed, "steps": k}, cls.name)
                     )
                     log = TrainingLog()
-                    log.append(k - 1, {n: vals[n][r] for n in vals})
+                    log.append(k - 1, {name: vals[name][i] for name in vals})
                     log.info["snapshot_of_steps"] = top
-                    out.append(FitResult(copy.deepcopy(policy), log, wall))
-                snaps[k] = out
+                    snaps[k][r] = FitResult(copy.deepcopy(policy), log, wall)
             return terms
 
-    _Snapshotting(cfg).fit_many(list(datasets), list(seeds))
-    return snaps
+    _Snapshotting(cfg).fit_many(datasets, group_seeds)
 
 
 def _cell_key(spec: RunSpec) -> str:

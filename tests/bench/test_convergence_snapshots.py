@@ -61,3 +61,20 @@ def test_snapshot_is_the_shorter_run(name, cartpole_demos):
 def test_snapshot_refuses_a_staged_learner(cartpole_demos):
     with pytest.raises(ValueError, match="only proven"):
         snapshots.fit_snapshots(make_learner("dsfn"), [cartpole_demos], [0], [5])
+
+
+def test_snapshot_runs_that_fit_many_batches_apart(cartpole_demos):
+    # BC groups runs by their effective minibatch size: a batch larger than both data sets
+    # puts the two runs (of different sizes) in two groups, each read at its own snapshots.
+    data = [to_transitions(cartpole_demos, stride=s) for s in (2, 3)]
+    assert len(data[0]) != len(data[1])
+    opts = {"batch_size": 100_000, "log_every": 7}
+    snaps = snapshots.fit_snapshots(make_learner("bc", **opts), data, [3, 4], BUDGETS)
+    probe = np.concatenate([d.states for d in data])
+    for k in BUDGETS:
+        plain = make_learner("bc", steps=k, **opts).fit_many(data, [3, 4])
+        for snap, ref in zip(snaps[k], plain, strict=True):
+            np.testing.assert_allclose(
+                snap.policy.scores(probe), ref.policy.scores(probe), rtol=1e-6, atol=1e-7
+            )
+            assert snap.policy.config == ref.policy.config
