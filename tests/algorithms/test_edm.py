@@ -95,3 +95,64 @@ def test_cli_train(cartpole, tmp_path):
     argv = ["train", "--algo", "edm", "--data", str(data), "--out", str(out), "--steps", "20"]
     assert main([*argv, "--sgld-steps", "3", "--no-progress"]) == 0
     assert load_policy(out).config["sgld_steps"] == 3
+
+
+def test_one_update_replayed_by_hand_per_run(cartpole):
+    """One update of two runs, replayed from the module docstring with copies of the runs'
+    generators and network: each run draws ``batch_size`` buffer slots, re-initialises each
+    with probability ``reinit_prob`` from Uniform(-scale, scale)^d, runs ``sgld_steps`` SGLD
+    steps from there, writes the samples back to those slots (and nowhere else), and the
+    returned terms are the loss's on the expert batch and the samples, with the largest
+    |logsumexp f| and |x| of that run alone."""
+    import copy
+
+    import numpy as np
+
+    from ckil.algorithms.engine import Runs
+    from ckil.data import to_transitions
+
+    opts = {"batch_size": 8, "buffer_size": 500, "sgld_steps": 2, "reinit_prob": 0.5}
+    learner = make_learner("edm", **opts, sgld_step=0.3, sgld_noise=0.05, sgld_init_scale=2.0)
+    data = to_transitions(cartpole)
+    runs = Runs((0, 1))
+    state = learner.init_state([data, data], learner.config, runs)
+    stage = next(iter(learner.stages(state, learner.config)))
+    batch = stage.data.sample(runs.rngs, 8)
+    rngs = copy.deepcopy(runs.rngs)
+    gens = [torch.Generator().set_state(g.get_state()) for g in runs.generators]
+    net = copy.deepcopy(state.net)
+    buf = state.buffer.clone()
+    slots, starts, fresh_total = [], [], 0
+    for r, rng in enumerate(rngs):
+        sl = rng.integers(0, 500, size=8)
+        start = buf[r, torch.as_tensor(sl)].clone()
+        fresh = rng.random(8) < 0.5
+        fresh_total += int(fresh.sum())
+        new = rng.uniform(-2.0, 2.0, (int(fresh.sum()), 4))
+        start[torch.as_tensor(fresh)] = torch.as_tensor(new, dtype=torch.float32)
+        slots.append(sl)
+        starts.append(start)
+    x = torch.stack(starts)
+    for _ in range(2):
+        x.requires_grad_(True)
+        (g,) = torch.autograd.grad(torch.logsumexp(net(x), dim=-1).sum(), x)
+        eps = torch.stack([torch.randn(8, 4, generator=gen) for gen in gens])
+        x = (x + 0.3 * g + 0.05 * eps).detach()
+    with torch.no_grad():
+        fp, fq = net(batch["x"]), net(x)
+    terms = stage.update(state, batch, 0)
+    assert 0 < fresh_total < 16 and len(set(slots[0])) == len(set(slots[1])) == 8
+    for r in range(2):
+        want = slow_edm_loss(fp[r].tolist(), batch["a"][r].tolist(), fq[r].tolist())
+        got = [terms[k][r].item() for k in ("loss", "loss_pi", "loss_rho")]
+        assert got == pytest.approx(want, rel=1e-5, abs=1e-6)
+        lse_p = torch.logsumexp(fp[r], -1)
+        lse_q = torch.logsumexp(fq[r], -1)
+        assert terms["energy_data"][r].item() == pytest.approx(-lse_p.mean().item(), rel=1e-5)
+        assert terms["energy_sgld"][r].item() == pytest.approx(-lse_q.mean().item(), rel=1e-5)
+        big = torch.cat([lse_p, lse_q]).abs().max().item()
+        assert terms["energy_max"][r].item() == pytest.approx(big, rel=1e-5)
+        assert terms["sgld_x_max"][r].item() == pytest.approx(x[r].abs().max().item(), rel=1e-6)
+        kept = np.setdiff1d(np.arange(500), slots[r])
+        torch.testing.assert_close(state.buffer[r, torch.as_tensor(slots[r])], x[r])
+        assert torch.equal(state.buffer[r, torch.as_tensor(kept)], buf[r, torch.as_tensor(kept)])
