@@ -166,4 +166,4 @@ def test_max_margin_is_zero_when_mu_e_is_a_policy_s():
     mu_e = np.array([1.0, 2.0])
     w, t, lam = max_margin_weights(mu_e, mu_e[None])
     assert t == 0.0 and lam.tolist() == [1.0]
-    np.testing.assert_array_equal(w, np.zeros(2))
+    assert w.shape == (2,) and w.dtype == np.float64 and not w.any()

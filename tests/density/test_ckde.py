@@ -246,17 +246,19 @@ def test_neighbour_cap_report_by_hand():
     tol^(d_k^2 / r^2) on a dropped kernel value, d_k the nearest capped k-th distance."""
     tol, r = 1e-8, 2.5
     h = r**2 / (2 * math.log(1 / tol))  # truncation radius exactly r
-    s = np.array([0.0, 0.8, 1.6, 2.4, 10.0, 20.0, 20.8])[:, None]  # k = 3: rows 0-3 capped
-    s2 = np.array([0.0, 1.0, 2.0, 10.0, 20.0, 30.0, 40.0])[:, None]  # rows 0-2 capped
+    s = np.array([0.0, 0.5, 1.6, 2.4, 10.0, 20.0, 20.8])[:, None]  # k = 3: rows 0-3 capped
+    s2 = np.array([0.0, 1.2, 2.4, 10.0, 20.0, 30.0, 40.0])[:, None]  # rows 0-2 capped
     a = np.array([0, 1, 0, 1, 0, 1, 0])
     kde = ConditionalKDE(
         h, action_kernel="indicator", backend="neighbors", tol=tol, max_neighbors=3
     )
     kde.fit(s, a, s2, a, n_actions=2).balance_statistics("observed")
-    # states: 3rd-nearest distances 1.6, 0.8, 0.8, 1.6 inside r (rows 5, 6 have only two
-    # points within r); next states: 2, 1, 2.
+    # states: 3rd-nearest distances 1.6, 1.1, 1.1, 1.9 inside r (the 2nd-nearest: 0.5, 0.5,
+    # 0.8, 0.8; rows 5, 6 have only two points within r); next states: 2.4, 1.2, 2.4. The
+    # largest fraction and bound both come from the states, the first pair set.
     assert kde.truncation_["rows_capped"] == pytest.approx(4 / 7, rel=1e-12)
-    want = max(tol ** (0.8**2 / r**2), tol ** (1.0**2 / r**2))
+    want = max(tol ** (1.1**2 / r**2), tol ** (1.2**2 / r**2))
+    assert want == tol ** (1.1**2 / r**2)
     assert kde.truncation_["max_dropped_relative"] == pytest.approx(want, rel=1e-9)
     # A cap of n neighbours cuts nothing and reports nothing, even when every point lies
     # within r of every other.
