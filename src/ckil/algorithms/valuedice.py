@@ -56,8 +56,13 @@ Defaults and deviations
 -----------------------
 * γ 0.99, ν Adam lr 1e-3, actor Adam lr 1e-5, batch 256 (capped at the data size), gradient
   penalty 10, orthogonal regularisation 1e-4: the reference's values.
-* Updates: 10,000 (the paper's Appendix G budget for imitation baselines; the reference
-  trains online for far longer). Minibatches are drawn uniformly with replacement.
+* Updates: 495,000, the reference code's budget (google-research ``value_dice/train_eval.py``
+  defaults: 1e5 environment steps, 5 updates per step from step 1,000 on, i.e.
+  99,001 x 5 = 495,005, rounded). The CKIL paper's Appendix G budget for the imitation baselines, 10,000
+  updates, is the ``ckil_paper`` preset; it was the default until the convergence check
+  (docs/results/convergence.md) found ValueDICE still improving there (CartPole, tau = 3:
+  69 -> 137 from 10k to 20k updates, every repeat up). Minibatches are drawn uniformly with
+  replacement.
 * States are standardised with the expert mean and std (the reference does this too).
 * Readout: argmax of the actor's logits (deterministic evaluation); the returned
   :class:`~ckil.policies.MLPPolicy` is the actor.
@@ -100,7 +105,7 @@ class ValueDICEConfig(RunConfig):
     actor_lr: float = option(1e-5, "Adam learning rate of the actor", low=0, low_open=True)
     gamma: float = option(0.99, "discount factor", low=0, high=1, low_open=True)
     batch_size: int = option(256, "minibatch size (capped at the number of transitions)", low=1)
-    steps: int = option(10_000, "number of gradient updates", low=1)
+    steps: int = option(495_000, "number of gradient updates (the reference code's budget)", low=1)
     gumbel_temperature: float = option(
         1.0, "temperature of the Gumbel-softmax relaxed actor action", low=0, low_open=True
     )
@@ -219,7 +224,9 @@ class ValueDICE(Learner[ValueDICEConfig, ValueDICEState]):
     name = "valuedice"
     Config = ValueDICEConfig
     presets: ClassVar[dict[str, dict[str, Any]]] = {
-        "reference_code": {"nu_hidden": (256, 256), "actor_hidden": (256, 256)}
+        "reference_code": {"nu_hidden": (256, 256), "actor_hidden": (256, 256)},
+        # the CKIL paper's Appendix G budget for the imitation baselines
+        "ckil_paper": {"steps": 10_000},
     }
     batchable = True
 
