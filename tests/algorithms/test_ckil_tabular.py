@@ -119,3 +119,22 @@ def test_bc_tabular_one_step_by_hand():
     np.add.at(counts, (state.grid.index(data.states), data.actions), 1.0)
     want = 0.3 * (counts - counts.sum(1, keepdims=True) / k)
     np.testing.assert_allclose(state.logits.detach().numpy(), want, rtol=1e-12, atol=1e-15)
+
+
+def test_ckil_tabular_update_terms_by_hand():
+    """From uniform pi (zero logits) one update returns its terms under their log names:
+    the entropy term lam * n_cells * ln(1/A) over the cells it weighs, and loss = balance +
+    entropy term."""
+    from ckil.algorithms.engine import Runs
+    from ckil.data import to_transitions
+
+    data = to_transitions(collect("MountainCar-v0", "heuristic", 1, seed=0, epsilon=0.05))
+    learner = make_learner("ckil_tabular", grid="mountaincar", lam=0.3)
+    state = learner.init_state([data], learner.config, Runs((0,)))
+    stage = next(iter(learner.stages(state, learner.config)))
+    terms = stage.update(state, None, 0)
+    assert set(terms) == {"loss", "balance", "entropy_term"}
+    n_cells = len(state.vis)
+    assert terms["entropy_term"].item() == pytest.approx(0.3 * n_cells * np.log(1 / 3), rel=1e-9)
+    total = terms["balance"].item() + terms["entropy_term"].item()
+    assert terms["loss"].item() == pytest.approx(total, rel=1e-12)
