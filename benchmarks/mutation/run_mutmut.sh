@@ -4,7 +4,7 @@
 #   nice -n 12 benchmarks/mutation/run_mutmut.sh                              # whole scope
 #   nice -n 12 benchmarks/mutation/run_mutmut.sh src/ckil/algorithms/bc.py    # some files
 # Resumable: mutmut keeps its verdicts in mutants/; rerunning continues where it stopped.
-# Needs mutmut (pip install mutmut); uses one test process (CPU-heavy: run it niced).
+# Needs mutmut (pip install -e ".[mutation]"); uses one test process (CPU-heavy: run it niced).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 unset PYTHONPATH  # mutmut puts mutants/src first on sys.path itself

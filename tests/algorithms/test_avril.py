@@ -11,6 +11,8 @@ from ckil.algorithms.avril import avril_loss
 from ckil.errors import ConfigError, DataError, DivergenceError
 from ckil.experts import collect
 
+from .two_runs import first_batch_of_two_runs
+
 
 def test_avril_loss_matches_slow_formula():
     q = [[1.0, -0.5, 0.2], [0.3, 0.3, -1.0]]
@@ -81,16 +83,9 @@ def test_one_update_returns_the_elbo_of_its_batch_per_run(cartpole, state_only):
     """Two runs in one state: ``update`` returns each run's slow-formula terms on its batch,
     with the encoder's reward (mu, log sigma) read per state or per (state, action) and log
     sigma clamped to [log_sigma_min, log_sigma_max] (here tight enough to bind)."""
-    from ckil.algorithms.engine import Runs
-    from ckil.data import to_transitions
-
     cfg = {"batch_size": 8, "gamma": 0.8, "state_only": state_only}
     learner = make_learner("avril", **cfg, log_sigma_min=-0.02, log_sigma_max=0.03)
-    data = to_transitions(cartpole)
-    runs = Runs((0, 1))
-    state = learner.init_state([data, data], learner.config, runs)
-    stage = next(iter(learner.stages(state, learner.config)))
-    batch = stage.data.sample(runs.rngs, 8)
+    _, state, stage, batch = first_batch_of_two_runs(learner, cartpole, 8)
     k = 2
     with torch.no_grad():
         q, qn = state.q(batch["s"]).tolist(), state.q(batch["s2"]).tolist()

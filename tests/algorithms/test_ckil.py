@@ -100,18 +100,23 @@ def test_literal_reading_learns_the_algebras_pi_star(mode):
     assert np.all(pi < 0.6)
 
 
+def _stats(state_index, actions, A, B, C):
+    """One run's balance statistics from lists: point j at state ``state_index[j]`` with
+    action ``actions[j]`` and float64 A, B, C."""
+    import torch
+
+    def f64(x):
+        return torch.tensor(x, dtype=torch.float64)
+
+    return _TorchStats(torch.tensor(state_index), torch.tensor(actions), f64(A), f64(B), f64(C))
+
+
 @pytest.mark.parametrize("weighting", ["sum", "mean", "normalized"])
 def test_balance_loss_by_hand(weighting):
     import torch
 
     probs = torch.tensor([[0.25, 0.75], [0.5, 0.5]], dtype=torch.float64)
-    stats = _TorchStats(
-        state_index=torch.tensor([0, 0, 1]),
-        actions=torch.tensor([0, 1, 1]),
-        A=torch.tensor([0.2, 0.6, 0.0], dtype=torch.float64),
-        B=torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64),
-        C=torch.tensor([0.1, 0.5, 0.3], dtype=torch.float64),
-    )
+    stats = _stats([0, 0, 1], [0, 1, 1], A=[0.2, 0.6, 0.0], B=[1.0, 1.0, 0.0], C=[0.1, 0.5, 0.3])
     # quad_j = B pi^2 - 2 A pi + C
     quad = [0.0625 - 0.1 + 0.1, 0.5625 - 0.9 + 0.5, 0.3]
     plogp = [0.25 * np.log(0.25) + 0.75 * np.log(0.75), np.log(0.5)]  # both negative
@@ -168,20 +173,8 @@ def test_balance_loss_of_padded_runs_equals_each_run_alone(weighting):
 
     g = torch.Generator().manual_seed(0)
     probs = torch.softmax(torch.randn(2, 3, 2, generator=g, dtype=torch.float64), -1)
-    one = _TorchStats(
-        state_index=torch.tensor([0, 1, 2]),
-        actions=torch.tensor([1, 0, 1]),
-        A=torch.tensor([0.2, 0.6, 0.1], dtype=torch.float64),
-        B=torch.tensor([1.0, 2.0, 0.5], dtype=torch.float64),
-        C=torch.tensor([0.1, 0.5, 0.3], dtype=torch.float64),
-    )
-    two = _TorchStats(  # two points on two states
-        state_index=torch.tensor([0, 1]),
-        actions=torch.tensor([0, 0]),
-        A=torch.tensor([0.3, 0.4], dtype=torch.float64),
-        B=torch.tensor([1.5, 1.0], dtype=torch.float64),
-        C=torch.tensor([0.2, 0.2], dtype=torch.float64),
-    )
+    one = _stats([0, 1, 2], [1, 0, 1], A=[0.2, 0.6, 0.1], B=[1.0, 2.0, 0.5], C=[0.1, 0.5, 0.3])
+    two = _stats([0, 1], [0, 0], A=[0.3, 0.4], B=[1.5, 1.0], C=[0.2, 0.2])  # 2 points, 2 states
     both = _TorchStats(
         state_index=torch.tensor([[0, 1, 2], [0, 1, 0]]),
         actions=torch.tensor([[1, 0, 1], [0, 0, 0]]),

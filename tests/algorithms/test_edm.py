@@ -13,6 +13,8 @@ from ckil.errors import DivergenceError
 from ckil.experts import collect
 from ckil.policies import load_policy
 
+from .two_runs import first_batch_of_two_runs
+
 
 @pytest.fixture(scope="module")
 def cartpole():
@@ -108,16 +110,9 @@ def test_one_update_replayed_by_hand_per_run(cartpole):
 
     import numpy as np
 
-    from ckil.algorithms.engine import Runs
-    from ckil.data import to_transitions
-
     opts = {"batch_size": 8, "buffer_size": 500, "sgld_steps": 2, "reinit_prob": 0.5}
     learner = make_learner("edm", **opts, sgld_step=0.3, sgld_noise=0.05, sgld_init_scale=2.0)
-    data = to_transitions(cartpole)
-    runs = Runs((0, 1))
-    state = learner.init_state([data, data], learner.config, runs)
-    stage = next(iter(learner.stages(state, learner.config)))
-    batch = stage.data.sample(runs.rngs, 8)
+    runs, state, stage, batch = first_batch_of_two_runs(learner, cartpole, 8)
     rngs = copy.deepcopy(runs.rngs)
     gens = [torch.Generator().set_state(g.get_state()) for g in runs.generators]
     net = copy.deepcopy(state.net)

@@ -14,6 +14,8 @@ from ckil.errors import DivergenceError
 from ckil.experts import collect
 from ckil.policies import load_policy
 
+from .two_runs import first_batch_of_two_runs, scale_run_zero
+
 
 @pytest.fixture(scope="module")
 def cartpole():
@@ -99,18 +101,10 @@ def test_one_update_returns_the_loss_of_its_batch_per_run(cartpole):
     """Two runs (different networks) in one state, non-default alpha, gamma and chi2_alpha:
     ``update`` returns each run's slow-formula terms on its batch, and the largest |Q| over
     s and s' of that run alone."""
-    from ckil.algorithms.engine import Runs
-    from ckil.data import to_transitions
-
     learner = make_learner("iq_learn", batch_size=8, alpha=0.5, gamma=0.9, chi2_alpha=2.0)
-    data = to_transitions(cartpole)
-    runs = Runs((0, 1))
-    state = learner.init_state([data, data], learner.config, runs)
-    stage = next(iter(learner.stages(state, learner.config)))
-    batch = stage.data.sample(runs.rngs, 8)
+    _, state, stage, batch = first_batch_of_two_runs(learner, cartpole, 8)
+    scale_run_zero(state.net)  # run 0's Q an order of magnitude above run 1's
     with torch.no_grad():
-        for p in state.net.parameters():  # run 0's Q an order of magnitude above run 1's
-            p[0] *= 4.0
         q, qn = state.net(batch["s"]).tolist(), state.net(batch["s2"]).tolist()
     terms = stage.update(state, batch, 0)
     for r in range(2):
