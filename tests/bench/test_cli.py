@@ -145,11 +145,34 @@ def test_only_runs_a_slice_and_the_whole_sweep_resumes_from_it(bench_env, capsys
     assert len(part) == 4  # 2 taus x 2 repeats
     sweep = [r for r in read_rows("s.jsonl") if r["type"] == "sweep"][-1]
     assert sweep["only"] == {"experiment": ["figure1"], "label": ["bc-copy"]}
+    # the slice records the WHOLE sweep's plan, so the report can list what never ran
+    specs = expand_runs(load_config(cfg))
+    total = len(specs)
+    plan = [dict(zip(sweep["plan"]["fields"], c, strict=True)) for c in sweep["plan"]["cells"]]
+    assert sum(c["repeats"] for c in plan) == total
+    assert {(c["experiment"], c["env_id"], c["tau"], c["label"]) for c in plan} == {
+        (r.experiment, r.env_id, r.tau, r.label) for r in specs
+    }
+    assert main(["report", "s.jsonl", "--out", "rep"]) == 0
+    md = Path("rep/report.md").read_text()
+    n_cells = len(plan)
+    assert f"4 of {total} planned runs finished" in md
+    assert (
+        f"of {n_cells} planned cells (experiment × data × environment × τ × method), 2 have" in md
+    )
+    assert f"0 are started but short, and {n_cells - 2} are not started" in md
+    not_started = md.split("Planned cells not started yet", 1)[1].split("</details>", 1)[0]
+    assert "| figure2 | full | bc | MountainCar-v0: 1 |" in not_started
+    assert "| figure1 | full | bc | CartPole-v1: 1, 2 |" in not_started
+    assert "bc-copy" not in not_started  # both of its cells are finished
     capsys.readouterr()
     assert main(args) == 0  # the whole sweep keeps the slice's rows and does the rest
-    total = len(expand_runs(load_config(cfg)))
     assert f"{total - 4} runs done (0 failed), 4 already finished" in capsys.readouterr().out
     assert len(_runs("s.jsonl")) == total
+    assert main(["report", "s.jsonl", "--out", "rep"]) == 0
+    md = Path("rep/report.md").read_text()
+    assert f"{total} of {total} planned runs finished (100.0 %)" in md
+    assert "not started yet" not in md
     assert main([*args, "--only", "label=nope"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("ckil: error: --only label=nope matches no run")

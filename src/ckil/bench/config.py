@@ -61,6 +61,7 @@ from ckil.envs import VARIANTS, check_variant, resolve_env_id
 from ckil.errors import CkilError, ConfigError
 
 __all__ = [
+    "PLAN_FIELDS",
     "AlgoEntry",
     "Experiment",
     "PoolSpec",
@@ -71,6 +72,7 @@ __all__ = [
     "load_config",
     "load_profile",
     "parse_config",
+    "plan_cells",
     "profile_names",
     "stable_hash",
 ]
@@ -742,6 +744,39 @@ def parse_selection(items: Sequence[str]) -> dict[str, tuple[str, ...]]:
         vals = tuple(v.strip() for v in values.split(",") if v.strip())
         out[key] = tuple(dict.fromkeys(out.get(key, ()) + vals))
     return out
+
+
+#: the columns of a sweep row's ``plan["cells"]`` (:func:`plan_cells`)
+PLAN_FIELDS = (
+    "experiment",
+    "env_id",
+    "variant",
+    "tau",
+    "label",
+    "stride",
+    "offset",
+    "repeats",
+    "eval_episodes",
+)
+
+
+def plan_cells(runs: Sequence[RunSpec]) -> dict[str, Any]:
+    """The cells a sweep plans, compactly, for its ``sweep`` row: ``{"fields": PLAN_FIELDS,
+    "cells": [[...], ...]}``, one list per (experiment, environment, variant, tau, label,
+    subsample) with its number of repeats and evaluation episodes, in the sweep's order.
+
+    The report compares it with the rows, so that a cell that was never run is listed as
+    such instead of silently missing (a slice run with ``--only`` still records the whole
+    plan)."""
+    cells: dict[tuple[Any, ...], list[Any]] = {}
+    for r in runs:
+        key = (r.experiment, r.env_id, r.variant, r.tau, r.label, r.stride, r.offset)
+        if key in cells:
+            cells[key][7] += 1
+            cells[key][8] = min(cells[key][8], r.eval_episodes)
+        else:
+            cells[key] = [*key, 1, r.eval_episodes]
+    return {"fields": list(PLAN_FIELDS), "cells": list(cells.values())}
 
 
 def select_runs(runs: Sequence[RunSpec], selection: Mapping[str, Sequence[str]]) -> list[RunSpec]:

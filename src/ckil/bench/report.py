@@ -438,7 +438,16 @@ def _completeness_section(ctx: ReportContext) -> list[str]:
     """A banner under the title: how complete the sweep is (``ckil.bench.stats_report``)."""
     from ckil.bench.stats_report import completeness_note
 
-    return [completeness_note(ctx.latest, ctx.results.stem), ""]
+    planned = [s for s in ctx.sweeps if s.get("plan")]
+    if not planned:
+        return [completeness_note(ctx.latest, ctx.results.stem), ""]
+    last = planned[-1]  # the plan of the config the newest sweep ran
+    return [
+        completeness_note(
+            ctx.latest, ctx.results.stem, plan=last["plan"], config_name=last.get("config_name", "")
+        ),
+        "",
+    ]
 
 
 @register_section("statistics")

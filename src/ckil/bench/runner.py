@@ -42,7 +42,14 @@ from typing import Any
 import numpy as np
 
 from ckil.algorithms.base import FitResult, Learner, config_to_dict
-from ckil.bench.config import RunSpec, SweepConfig, expand_runs, select_runs, stable_hash
+from ckil.bench.config import (
+    RunSpec,
+    SweepConfig,
+    expand_runs,
+    plan_cells,
+    select_runs,
+    stable_hash,
+)
 from ckil.bench.store import ResultsStore
 from ckil.data.transitions import Transitions
 from ckil.errors import CkilError
@@ -521,6 +528,7 @@ def _run_sweep(
         logger.info(f"notice: {n}")
     if not runs:
         raise CkilError(f"sweep {cfg.name!r} has no runs (no registered algorithm matched)")
+    plan = plan_cells(runs)  # the whole sweep's cells, also when a slice runs
     runs = select_runs(runs, only)
     if not runs:
         raise CkilError(f"sweep {cfg.name!r}: no run matches every key of the selection {only}")
@@ -628,6 +636,7 @@ def _run_sweep(
                 "ray_address": ray_address,
                 "runs_total": len(runs),
                 "only": {k: list(v) for k, v in only.items()},
+                "plan": plan,
                 "runs_done": done_now,
                 "runs_failed": n_failed,
                 "interrupted": interrupted,

@@ -673,9 +673,74 @@ def stats_section(
     return "\n".join(md), figures
 
 
-def completeness_note(rows: Sequence[dict[str, Any]], source: str = "results") -> str:
-    """One paragraph: whether every cell has the protocol's repeats and episodes."""
-    return "\n".join(_completeness(run_scores(rows, source)))
+def completeness_note(
+    rows: Sequence[dict[str, Any]],
+    source: str = "results",
+    plan: dict[str, Any] | None = None,
+    config_name: str = "",
+) -> str:
+    """One paragraph: whether every cell has the protocol's repeats and episodes; with the
+    sweep's ``plan`` (its last ``sweep`` row's, :func:`ckil.bench.config.plan_cells`), also
+    how many planned runs are finished and which planned cells were never started."""
+    runs = run_scores(rows, source)
+    lines = _plan_progress(runs, plan, config_name) if plan else []
+    return "\n".join([*lines, *_completeness(runs)])
+
+
+def _plan_progress(
+    runs: Sequence[RunScore], plan: dict[str, Any], config_name: str = ""
+) -> list[str]:
+    try:
+        fields = list(plan["fields"])
+        cells = [dict(zip(fields, c, strict=True)) for c in plan["cells"]]
+    except (KeyError, TypeError, ValueError) as e:
+        raise FormatError(f"the sweep row's plan is malformed ({e})") from None
+    done: dict[tuple[Any, ...], int] = defaultdict(int)
+    for r in runs:
+        if r.ok:
+            done[(r.experiment, r.env_id, r.variant, r.data, r.tau, r.label)] += 1
+    total = finished = n_full = n_short = 0
+    missing: dict[tuple[str, str, str], list[tuple[str, int]]] = defaultdict(list)
+    for c in cells:
+        data = _data({"subsample": {"stride": c["stride"], "offset": c["offset"]}})
+        key = (c["experiment"], c["env_id"], c["variant"], data, int(c["tau"]), c["label"])
+        want, have = int(c["repeats"]), done.get(key, 0)
+        total += want
+        finished += min(have, want)
+        if have >= want:
+            n_full += 1
+        elif have:
+            n_short += 1
+        else:
+            env = c["env_id"] + ("" if c["variant"] == "normal" else f" ({c['variant']})")
+            missing[(c["experiment"], data, c["label"])].append((env, int(c["tau"])))
+    n_missing = len(cells) - n_full - n_short
+    name = f" `{config_name}`" if config_name else ""
+    lines = [
+        f"**Progress against the sweep's plan** (config{name}, as its last `ckil bench` "
+        f"recorded it): {finished:,} of {total:,} planned runs finished "
+        f"({100 * finished / max(total, 1):.1f} %); of {len(cells):,} planned cells "
+        f"(experiment × data × environment × τ × method), {n_full:,} have all their planned "
+        f"repeats, {n_short:,} are started but short, and {n_missing:,} are not started."
+    ]
+    if missing:
+        lines += [
+            "",
+            "<details><summary>Planned cells not started yet</summary>",
+            "",
+            "| experiment | data | method | not started (environment: τ) |",
+            "|---|---|---|---|",
+        ]
+        for (exp, data, label), where in missing.items():
+            by_env: dict[str, list[int]] = defaultdict(list)
+            for env, tau in where:
+                by_env[env].append(tau)
+            cells_txt = "; ".join(
+                f"{env}: {', '.join(map(str, sorted(ts)))}" for env, ts in by_env.items()
+            )
+            lines.append(f"| {exp} | {data} | {label} | {cells_txt} |")
+        lines += ["", "</details>"]
+    return [*lines, ""]
 
 
 def _completeness(runs: Sequence[RunScore]) -> list[str]:
