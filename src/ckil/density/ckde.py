@@ -398,18 +398,24 @@ class ConditionalKDE:
         point itself included); with ``max_neighbors``, only each row's nearest that many."""
         from scipy.spatial import cKDTree
 
+        # Indices are int32 (scipy's sparse matrices store int32 below 2^31 entries anyway):
+        # at 10^6 points and 128 neighbours each index array is 0.5 GB instead of 1 GB.
+        itype = np.int32 if x.shape[0] < 2**31 else np.int64
         tree = cKDTree(x)
         if self.max_neighbors is None or self.max_neighbors >= self.n_:
             res = tree.sparse_distance_matrix(tree, radius, output_type="ndarray")
             return (
-                res["i"].astype(np.int64),
-                res["j"].astype(np.int64),
+                res["i"].astype(itype),
+                res["j"].astype(itype),
                 res["v"].astype(np.float64) ** 2,
             )
         k = int(self.max_neighbors)
-        dist, idx = tree.query(x, k=k, distance_upper_bound=radius)
+        # The query uses the caller's thread budget (torch's, which ckil bench sets per worker).
+        dist, idx = tree.query(
+            x, k=k, distance_upper_bound=radius, workers=max(1, torch.get_num_threads())
+        )
         ok = np.isfinite(dist)
-        rows = np.broadcast_to(np.arange(x.shape[0])[:, None], dist.shape)
+        rows = np.broadcast_to(np.arange(x.shape[0], dtype=itype)[:, None], dist.shape)
         capped = ok[:, -1]  # the k-th neighbour is inside the radius: the cap, not tol, truncated
         if capped.any():
             self.truncation_["rows_capped"] = max(
@@ -420,7 +426,10 @@ class ConditionalKDE:
             self.truncation_["max_dropped_relative"] = max(
                 self.truncation_.get("max_dropped_relative", 0.0), worst
             )
-        return rows[ok].astype(np.int64), idx[ok].astype(np.int64), dist[ok].astype(np.float64) ** 2
+        idx = idx.astype(itype, copy=False)
+        d2 = dist[ok]
+        d2 **= 2
+        return rows[ok], idx[ok], d2
 
     def _stats_neighbors(self, balance_points: str) -> BalanceStatistics:
         """Sparse kernel sums, with the same action-partition algebra as the dense backend,
@@ -432,30 +441,36 @@ class ConditionalKDE:
         # W: conditioning (s_i, a_i) against data (s_l, a_l), truncated in the state factor.
         r, col, d2 = self._pairs(self.states_, self.k2_.truncation_radius(self.tol))
         lk = self.k2_.log_state(d2) + self.k2_.log_action(self.actions_[r], self.actions_[col])
+        del d2
         keep = np.isfinite(lk)
         r, col, lk = r[keep], col[keep], lk[keep]
         row_max = np.full(n, -np.inf)
         np.maximum.at(row_max, r, lk)
         wv = np.exp(lk - row_max[r])
         row_sum = np.bincount(r, weights=wv, minlength=n)
-        WT = sparse.csr_matrix((wv / row_sum[r], (col, r)), shape=(n, n))  # W^T: data l x cond i
+        wv /= row_sum[r]
+        WT = sparse.csr_matrix((wv, (col, r)), shape=(n, n))  # W^T: data l x cond i
+        del r, col, lk, keep, wv  # the pair arrays are ~3 GB at 10^6 points
         # State factors between balance states s'_j and data s'_l (one pair set per bandwidth).
         with np.errstate(over="ignore"):
             c1, c3 = float(np.exp(self.k1_.log_const)), float(np.exp(self.k3_.log_const))
         r1, c1i, d1 = self._pairs(self.next_states_, self.k1_.truncation_radius(self.tol))
         S1 = sparse.csr_matrix((np.exp(self.k1_.log_state(d1)), (r1, c1i)), shape=(n, n))
+        del r1, c1i, d1
         same = self.k1_.h == self.k3_.h
         K3 = None
         if not same:
             r3, c3i, d3 = self._pairs(self.next_states_, self.k3_.truncation_radius(self.tol))
             K3 = sparse.csr_matrix((np.exp(self.k3_.log_state(d3)), (r3, c3i)), shape=(n, n))
+            del r3, c3i, d3
         F = np.exp(self.k1_.log_action_table())  # F[a, b]
         masks = [sparse.diags((self.next_actions_ == b).astype(np.float64)) for b in range(c)]
         S1_parts = [(S1 @ m).tocsr() for m in masks]  # columns l with a'_l = b
+        nnz = WT.nnz + S1.nnz + (K3.nnz if K3 is not None else 0)
+        del S1  # its parts hold every entry
         A = np.zeros((n, c))
         C = np.zeros((n, c))
         B = np.zeros(n)
-        nnz = WT.nnz + S1.nnz + (K3.nnz if K3 is not None else 0)
         block = 256
         for j0 in range(0, n, block):
             rows = slice(j0, min(j0 + block, n))
