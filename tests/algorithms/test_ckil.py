@@ -116,14 +116,15 @@ def test_balance_loss_by_hand(weighting):
     import torch
 
     probs = torch.tensor([[0.25, 0.75], [0.5, 0.5]], dtype=torch.float64)
-    stats = _stats([0, 0, 1], [0, 1, 1], A=[0.2, 0.6, 0.0], B=[1.0, 1.0, 0.0], C=[0.1, 0.5, 0.3])
-    # quad_j = B pi^2 - 2 A pi + C
-    quad = [0.0625 - 0.1 + 0.1, 0.5625 - 0.9 + 0.5, 0.3]
+    # B on both sides of 1 (normalized divides by it), one B = 0 point
+    stats = _stats([0, 0, 1], [0, 1, 1], A=[0.2, 0.3, 0.0], B=[2.0, 0.5, 0.0], C=[0.1, 0.5, 0.3])
+    # quad_j = B pi^2 - 2 A pi + C, pi = 0.25, 0.75, 0.5
+    quad = [2.0 * 0.0625 - 0.1 + 0.1, 0.5 * 0.5625 - 0.45 + 0.5, 0.3]
     plogp = [0.25 * np.log(0.25) + 0.75 * np.log(0.75), np.log(0.5)]  # both negative
     want_bal = {
         "sum": sum(quad),
         "mean": sum(quad) / (3 * 5),  # n_j = 3 balance points, n_cond = 5
-        "normalized": (quad[0] / 1.0 + quad[1] / 1.0 + 0.0) / 3,  # B = 0: weight 0
+        "normalized": (quad[0] / 2.0 + quad[1] / 0.5 + 0.0) / 3,  # B = 0: weight 0
     }[weighting]
     want_ent = 0.1 * (sum(plogp) if weighting == "sum" else np.mean(plogp))
     bal, ent = balance_loss(probs, stats, weighting, 0.1, 5)
@@ -190,3 +191,46 @@ def test_balance_loss_of_padded_runs_equals_each_run_alone(weighting):
         b1, e1 = balance_loss(probs[r, :states], stats, weighting, 0.1, float(n_cond[r]))
         assert bal[r].item() == pytest.approx(b1.item(), rel=1e-12)
         assert ent[r].item() == pytest.approx(e1.item(), rel=1e-12)
+
+
+@pytest.mark.parametrize("weighting", ["sum", "mean", "normalized"])
+def test_one_update_returns_each_runs_objective_before_its_step(cartpole, weighting):
+    """Two runs on different data (exact mode, every balance point in each update): the
+    update returns, per run, the objective of that run's network before the step on that
+    run's own statistics, ``loss = balance + entropy_term``, under the names CKIL-tabular
+    logs too (``test_ckil_tabular_update_terms_by_hand``)."""
+    import torch
+
+    from ckil.algorithms.engine import Runs
+
+    learner = make_learner("ckil", h1=0.3, batch_size=0, lam=0.2, loss_weighting=weighting)
+    runs = Runs((0, 1))
+    data = [to_transitions(cartpole, stride=5), to_transitions(cartpole, stride=7)]
+    state = learner.init_state(data, learner.config, runs)
+    stage = next(iter(learner.stages(state, learner.config)))
+    pts = state.points
+    with torch.no_grad():
+        probs = torch.softmax(state.net(pts.states), -1).double().numpy()
+    before = [p.detach().clone() for p in state.net.parameters()]
+    terms = stage.update(state, None, 0)
+    assert set(terms) == {"loss", "balance", "entropy_term"}
+    assert pts.n[0] != pts.n[1]  # the second run is padded
+    for r in range(2):
+        n, n_s = pts.n[r], int(pts.full.state_weight[r].sum())
+        si, a = pts.state_index[r, :n].numpy(), pts.actions[r, :n].numpy()
+        A, B, C = (pts.abc[r, :n, k].numpy() for k in range(3))
+        pi = probs[r, si, a]
+        quad = B * pi**2 - 2 * A * pi + C
+        n_cond = float(pts.n_cond[r])
+        bal = {
+            "sum": quad.sum(),
+            "mean": quad.sum() / (n * n_cond),
+            "normalized": np.mean(np.where(B > 0, quad / np.where(B > 0, B, 1.0), 0.0)),
+        }[weighting]
+        plogp = (probs[r, :n_s] * np.log(probs[r, :n_s])).sum(-1)
+        ent = 0.2 * (plogp.sum() if weighting == "sum" else plogp.mean())
+        assert terms["balance"][r].item() == pytest.approx(bal, rel=1e-9)
+        assert terms["entropy_term"][r].item() == pytest.approx(ent, rel=1e-9)
+        assert terms["loss"][r].item() == pytest.approx(bal + ent, rel=1e-12)
+    after = list(state.net.parameters())
+    assert all(not torch.equal(b[r], p[r]) for b, p in zip(before, after) for r in range(2))

@@ -14,17 +14,32 @@ from ckil.errors import DivergenceError
 from ckil.experts import collect
 
 
+def slow_j(nu_e, nu_next, nu_init, gamma):
+    diffs = [e - gamma * nx for e, nx in zip(nu_e, nu_next)]
+    n = len(diffs)
+    return math.log(sum(math.exp(x) for x in diffs) / n) - (1 - gamma) * sum(nu_init) / n
+
+
 def test_valuedice_objective_matches_slow_formula():
     nu_e = [0.5, -1.0, 2.0, 0.1]
     nu_next = [0.2, 0.3, -0.4, 1.0]
     nu_init = [1.0, 0.0, -2.0, 0.5]
-    gamma = 0.9
     j = valuedice_objective(
-        torch.tensor(nu_e), torch.tensor(nu_next), torch.tensor(nu_init), gamma
+        torch.tensor(nu_e), torch.tensor(nu_next), torch.tensor(nu_init), 0.9
     ).item()
-    diffs = [e - gamma * nx for e, nx in zip(nu_e, nu_next)]
-    slow = math.log(sum(math.exp(x) for x in diffs) / 4) - (1 - gamma) * sum(nu_init) / 4
-    assert j == pytest.approx(slow, rel=1e-6)
+    assert j == pytest.approx(slow_j(nu_e, nu_next, nu_init, 0.9), rel=1e-6)
+
+
+def test_valuedice_objective_of_two_runs_is_each_runs_own():
+    """``(R, B)`` inputs: run r's J from row r alone (no batch mean mixes the runs)."""
+    nu_e = [[0.5, -1.0, 2.0, 0.1], [1.5, 0.0, -0.5, 0.3]]
+    nu_next = [[0.2, 0.3, -0.4, 1.0], [-1.0, 0.8, 0.1, 0.0]]
+    nu_init = [[1.0, 0.0, -2.0, 0.5], [3.0, 2.0, 4.0, 1.0]]
+    j = valuedice_objective(torch.tensor(nu_e), torch.tensor(nu_next), torch.tensor(nu_init), 0.8)
+    assert j.shape == (2,)
+    for r in range(2):
+        want = slow_j(nu_e[r], nu_next[r], nu_init[r], 0.8)
+        assert j[r].item() == pytest.approx(want, rel=1e-6)
 
 
 def test_orthogonal_regularization_matches_slow_formula():
