@@ -267,3 +267,58 @@ def test_neighbour_cap_report_by_hand():
     full.fit(near, a, near, a, 2)
     full.balance_statistics("observed")
     assert full.truncation_ == {"tol": tol, "max_neighbors": 7}
+
+
+@pytest.mark.parametrize("h3", [0.02, 0.05])  # h3 != h1 (a pair set of its own), h3 == h1
+def test_neighbors_backend_counts_its_stored_entries_by_hand(h3):
+    """``nnz`` of the neighbours backend is the number of stored kernel entries: W's (pairs
+    of conditioning states within h2's radius sqrt(2 h ln(1/tol)), with equal actions under
+    the indicator kernel), S1's (next states within h1's radius), K3's when h3 != h1 (within
+    h3's), and T = K3 W^T's (j, i with some l linking them); 300 balance points make two row
+    blocks. The dense backend reports n_j * n_i."""
+    rng = np.random.default_rng(4)
+    n, tol, h1, h2 = 300, 1e-6, 0.05, 0.03
+    s = rng.uniform(-1, 1, (n, 2))
+    s2 = s + 0.05 * rng.normal(size=(n, 2))
+    a, a2 = rng.integers(2, size=n), rng.integers(2, size=n)
+    kde = ConditionalKDE(h1, h2, h3, backend="neighbors", tol=tol).fit(s, a, s2, a2, 2)
+    st = kde.balance_statistics("observed")
+
+    def within(x, h):
+        d2 = ((x[:, None] - x[None]) ** 2).sum(-1)
+        return d2 <= 2 * h * math.log(1 / tol)
+
+    w = within(s, h2) & (a[:, None] == a[None])
+    k1, k3 = within(s2, h1), within(s2, h3)
+    t = (k3.astype(np.int64) @ w.T.astype(np.int64)) > 0
+    want = w.sum() + k1.sum() + (k3.sum() if h3 != h1 else 0) + t.sum()
+    assert 0 < t.sum() < n * n  # sparse, and not trivially so
+    assert (st.backend, st.nnz) == ("neighbors", want)
+    dense = ConditionalKDE(h1, h2, h3, backend="dense").fit(s, a, s2, a2, 2)
+    assert (
+        dense.balance_statistics("observed").backend,
+        dense.balance_statistics("observed").nnz,
+    ) == ("dense", n * n)
+
+
+def test_neighbour_cap_with_repeated_states_keeps_every_row():
+    """Repeated states (here the last four, e.g. episodes that start alike) with a neighbour
+    cap below their number: the cap may drop a point's own pair in favour of an equal one,
+    yet every row, the last included, gets its statistics, finite, as without the cap
+    where no row is capped."""
+    rng = np.random.default_rng(0)
+    n = 40
+    s = np.stack(np.meshgrid(np.arange(8.0), np.arange(5.0)), -1).reshape(n, 2)  # 1 apart
+    s[-4:] = s[-5]  # five equal states, the last rows of the data
+    s2 = s.copy()  # so the next states repeat too
+    a, a2 = rng.integers(2, size=n), rng.integers(2, size=n)
+    fit = {"h1": 1e-4, "h2": 1e-4, "h3": 2e-4, "backend": "neighbors", "action_kernel": "gaussian"}
+    capped = ConditionalKDE(**fit, max_neighbors=3).fit(s, a, s2, a2, 2)
+    st = capped.balance_statistics("all_actions")
+    assert st.A.shape == st.B.shape == st.C.shape == (2 * n,)
+    assert np.isfinite(st.A).all() and np.isfinite(st.B).all() and (st.B > 0).all()
+    assert capped.truncation_["rows_capped"] == 5 / n
+    free = ConditionalKDE(**fit).fit(s, a, s2, a2, 2).balance_statistics("all_actions")
+    ok = np.repeat(np.arange(n) < n - 5, 2)  # isolated points: nothing within reach is capped
+    np.testing.assert_allclose(st.B[ok], free.B[ok], rtol=1e-12)
+    np.testing.assert_allclose(st.A[ok], free.A[ok], rtol=1e-12)
