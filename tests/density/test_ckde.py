@@ -322,3 +322,57 @@ def test_neighbour_cap_with_repeated_states_keeps_every_row():
     ok = np.repeat(np.arange(n) < n - 5, 2)  # isolated points: nothing within reach is capped
     np.testing.assert_allclose(st.B[ok], free.B[ok], rtol=1e-12)
     np.testing.assert_allclose(st.A[ok], free.A[ok], rtol=1e-12)
+
+
+def test_pointwise_densities_of_a_query_batch_by_brute_force():
+    """T-hat and P-hat at five queries in one call (one block of rows), against the formula
+    with literal bandwidths, W normalised per query; one query lies far
+    from the data, where T-hat underflows but log T-hat is finite and exact; actions as a
+    column, a list or (one query) a scalar give the same; a query whose action never occurs
+    is refused, named, even among valid ones."""
+    s, _, s2, a2 = _data(n=14, d=3, seed=5)
+    a = np.random.default_rng(5).integers(2, size=14)  # action 2 never occurs
+    h1, h2, h3 = 0.3, 0.5, 0.2
+    kde = ConditionalKDE(h1, h2, h3).fit(s, a, s2, a2, 3)  # one block of query rows
+    qs = np.vstack([s[:4] + 0.1, [[40.0, 0.0, 0.0]]])  # the last query: far from every s_k
+    qa, qs2, qa2 = (
+        np.array([0, 1, 1, 0, 1]),
+        np.vstack([s2[3:7] - 0.2, [[0.0, 30.0, 0.0]]]),
+        [0, 2, 1, 1, 0],
+    )
+
+    def log_w(q, b):  # log W_k(q, b) over the data k (indicator action kernel)
+        lk = np.array(
+            [-((q - s[k]) @ (q - s[k])) / (2 * h2) if a[k] == b else -np.inf for k in range(14)]
+        )
+        return lk - (lk.max() + np.log(np.exp(lk - lk.max()).sum()))
+
+    def log_t(q, b, q2):
+        lk = log_w(q, b) + np.array([-((q2 - s2[k]) @ (q2 - s2[k])) / (2 * h3) for k in range(14)])
+        return lk.max() + np.log(np.exp(lk - lk.max()).sum()) - 1.5 * math.log(2 * math.pi * h3)
+
+    want_log_t = [log_t(qs[q], qa[q], qs2[q]) for q in range(5)]
+    got = kde.log_transition_density(qs, qa[:, None], qs2)
+    np.testing.assert_allclose(got, want_log_t, rtol=1e-10)
+    assert want_log_t[4] < -1000  # T-hat itself underflows there
+    t = [
+        sum(np.exp(log_w(qs[q], qa[q])[k]) * _gauss(qs2[q] - s2[k], h3, True) for k in range(14))
+        for q in range(4)
+    ]
+    np.testing.assert_allclose(kde.transition_density(qs[:4], list(qa[:4]), qs2[:4]), t, rtol=1e-10)
+    p = [
+        sum(
+            np.exp(log_w(qs[q], qa[q])[k])
+            * _gauss(qs2[q] - s2[k], h1, True)
+            * _act(qa2[q], a2[k], "indicator", h1, True, 3)
+            for k in range(14)
+        )
+        for q in range(4)
+    ]
+    np.testing.assert_allclose(kde.joint_density(qs[:4], qa[:4], qs2[:4], qa2[:4]), p, rtol=1e-10)
+    assert kde.transition_density(qs[1], 1, qs2[1])[0] == pytest.approx(t[1], rel=1e-12)
+    with pytest.raises(
+        CkilError,
+        match=r"^a query \(s, a\) has zero kernel weight on every data tuple \(its action never occurs\)$",
+    ):
+        kde.transition_density(qs[:3], [0, 2, 1], qs2[:3])
