@@ -1,6 +1,7 @@
 """Plots and the table of docs/results/convergence.md from the budget sweep's rows.
 
     python docs/results/fidelity/convergence_plot.py [RESULTS.jsonl ...] [--out DIR]
+        [--algos A,B] [--prefix NAME]
 
 Reads the run rows of the sweeps (default: ``docs/results/fidelity/convergence.jsonl``),
 keeps the latest ``ok`` row of every run id, and groups them by method, environment, tau
@@ -16,6 +17,14 @@ se its standard error, both as shares of the expert-random range, a cell is *ris
 d > max(5%, 2 se), *falling* when d < -max(5%, 2 se), else *flat*. It
 reads returns only to decide whether more updates change them, never to pick a budget
 among the points: a method that is rising somewhere goes to its reference budget.
+
+Round 2 (written 2026-12-14 before any round-2 ValueDICE point existed): ValueDICE's reference
+budget (495,000 updates) is beyond this machine for the paper reproduction, so its curve is
+measured on a doubling grid (5k ... 80k, 5 repeats) and the same test is applied at every
+doubling k -> 2k (the "doubling chain" table). The *plateau budget* is the smallest k of the
+grid at which every cell is flat or falling from k to 2k; the reproduction may use it in
+place of the reference budget (the learner default stays the reference's). If no k
+qualifies, there is no plateau budget and the reference budget stands.
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ DEFAULT_BUDGET = {
     "valuedice": 10_000,
     "edm": 10_000,
     "dsfn": 32_000,
+    "ckil": 2_000,
 }
 DSFN_TOTAL = {"x0.5": 16_000, "x1": 32_000, "x2": 64_000, "x4": 128_000, "paper": 900_000}
 THRESHOLD = 0.05
@@ -91,26 +101,54 @@ def table(rows: list[dict[str, Any]], refs: dict[str, dict[str, float]]) -> tupl
                     pts.append(
                         f"{mark}{k / 1000:g}k{mark}: {v.mean():.0f} ± {v.std():.0f} (n={len(v)})"
                     )
-                delta, verdict = "–", "incomplete"
-                if b in by_budget and 2 * b in by_budget:
-                    common = sorted(set(by_budget[b]) & set(by_budget[2 * b]))
-                    if common:
-                        span = refs[env]["expert"] - refs[env]["random"]
-                        diffs = np.array([by_budget[2 * b][i] - by_budget[b][i] for i in common])
-                        d = diffs.mean() / span
-                        se = (
-                            diffs.std(ddof=1) / math.sqrt(len(diffs)) / span
-                            if len(diffs) > 1
-                            else 0.0
-                        )
-                        bar = max(THRESHOLD, 2 * se)
-                        delta = f"{d:+.3f} ± {se:.3f} (n={len(common)})"
-                        verdict = "rising" if d > bar else "falling" if d < -bar else "flat"
+                delta, verdict = change(by_budget, b, refs[env])
                 lines.append(f"| {algo} | {env} | {tau} | {'; '.join(pts)} | {delta} | {verdict} |")
     return lines, cells
 
 
-def plot(cells: Any, refs: dict[str, dict[str, float]], out: Path) -> list[Path]:
+def change(by_budget: Any, b: int, ref: dict[str, float]) -> tuple[str, str]:
+    """The verdict rule from budget b to 2b, paired by repeat: (``d ± se (n)``, verdict)."""
+    if b not in by_budget or 2 * b not in by_budget:
+        return "–", "incomplete"
+    common = sorted(set(by_budget[b]) & set(by_budget[2 * b]))
+    if not common:
+        return "–", "incomplete"
+    span = ref["expert"] - ref["random"]
+    diffs = np.array([by_budget[2 * b][i] - by_budget[b][i] for i in common])
+    d = diffs.mean() / span
+    se = diffs.std(ddof=1) / math.sqrt(len(diffs)) / span if len(diffs) > 1 else 0.0
+    bar = max(THRESHOLD, 2 * se)
+    verdict = "rising" if d > bar else "falling" if d < -bar else "flat"
+    return f"{d:+.3f} ± {se:.3f} (n={len(common)})", verdict
+
+
+def doubling_chain(
+    cells: Any, refs: dict[str, dict[str, float]], algo: str
+) -> tuple[list[str], int | None]:
+    """The rule at every doubling k -> 2k of ``algo``'s grid, and the plateau budget: the
+    smallest k at which every cell is flat or falling (None if no k of the grid is)."""
+    grid = sorted({k for env in cells[algo].values() for t in env.values() for k in t})
+    pairs = [k for k in grid if 2 * k in grid]
+    lines = [
+        "| env | τ | " + " | ".join(f"{k / 1000:g}k → {2 * k / 1000:g}k" for k in pairs) + " |",
+        "|---|---|" + "---|" * len(pairs),
+    ]
+    ok = dict.fromkeys(pairs, True)
+    for env in ENVS:
+        for tau in sorted(cells[algo].get(env, {})):
+            row = []
+            for k in pairs:
+                delta, verdict = change(cells[algo][env][tau], k, refs[env])
+                ok[k] = ok[k] and verdict in ("flat", "falling")
+                row.append(f"{delta.split(' (')[0]} {verdict}")
+            lines.append(f"| {env} | {tau} | " + " | ".join(row) + " |")
+    plateau = next((k for k in pairs if ok[k]), None)
+    return lines, plateau
+
+
+def plot(
+    cells: Any, refs: dict[str, dict[str, float]], out: Path, prefix: str = "convergence"
+) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -167,7 +205,7 @@ def plot(cells: Any, refs: dict[str, dict[str, float]], out: Path) -> list[Path]
                 if i == 0 and j == 0:
                     ax.legend(fontsize=7)
         fig.tight_layout()
-        path = out / f"convergence_{algo}.png"
+        path = out / f"{prefix}_{algo}.png"
         fig.savefig(path, dpi=90)
         plt.close(fig)
         written.append(path)
@@ -179,14 +217,28 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", nargs="*", type=Path, default=[here / "convergence.jsonl"])
     ap.add_argument("--out", type=Path, default=here.parent / "convergence")
+    ap.add_argument("--algos", default=None, help="only these methods (comma-separated)")
+    ap.add_argument("--prefix", default="convergence", help="file name prefix of the PNGs")
     args = ap.parse_args()
     rows, refs = load(args.results)
+    if args.algos:
+        keep = set(args.algos.split(","))
+        rows = [r for r in rows if r["algorithm"] in keep]
     lines, cells = table(rows, refs)
     args.out.mkdir(parents=True, exist_ok=True)
-    for p in plot(cells, refs, args.out):
+    for p in plot(cells, refs, args.out, args.prefix):
         print(f"wrote {p}")
     print(f"\n{len(rows)} runs\n")
     print("\n".join(lines))
+    for algo in cells:
+        grid = {k for env in cells[algo].values() for t in env.values() for k in t}
+        if len(grid) > 3:
+            chain, plateau = doubling_chain(cells, refs, algo)
+            print(f"\n{algo}: doubling chain (d ± se, share of expert − random; verdict)\n")
+            print("\n".join(chain))
+            print(
+                f"\n{algo}: plateau budget = {plateau if plateau is not None else 'none on this grid'}"
+            )
     assert not any(math.isnan(r["eval"]["mean"]) for r in rows)
 
 
