@@ -17,7 +17,10 @@ exact / BC and the absolute times against the targets (exact <= 2x BC and <= 30 
 * the statistics for 10^6 CartPole-v1 transitions (2,000 heuristic episodes of 500 steps),
   target <= 5 minutes and <= 8 GB on 2 cores, with the neighbour-cap truncation reported;
 * a CKIL training run (the default configuration, bandwidth-scale selection included) on
-  a whole 1,000-trajectory CartPole-v1 zoo pool (500,000 transitions).
+  a whole 1,000-trajectory CartPole-v1 zoo pool (500,000 transitions), and the same run at
+  the fixed ``--scale`` (``pool_train_fixed``; the default's selection also fits the wide
+  scales 1.0 and 0.3, whose kernels reach more than 5 % of the data, so the ``auto``
+  backend computes them densely, O(n^2): hours at this size).
 
 The statistics parts use the fixed ``--scale`` (default 0.1, the scale of the earlier
 measurements) so that their numbers do not include the five validation fits of the
@@ -61,7 +64,7 @@ def part(name: str) -> dict:
         ds = _data("CartPole-v1", 200)
     elif name == "huge_stats":
         ds = _data("CartPole-v1", 2000)
-    elif name == "pool_train":
+    elif name in ("pool_train", "pool_train_fixed"):
         from ckil.experts.pools import get_pool
 
         ds = get_pool("CartPole-v1", "zoo", 1000, 0)
@@ -91,8 +94,9 @@ def part(name: str) -> dict:
                 "truncation": kde.truncation_,
             }
         )
-    elif name == "pool_train":
-        fit = make_learner("ckil").fit(ds)
+    elif name in ("pool_train", "pool_train_fixed"):
+        kw = {"bandwidth_scale": SCALE} if name == "pool_train_fixed" else {}
+        fit = make_learner("ckil", **kw).fit(ds)
         info = fit.log.info
         out.update(
             {
@@ -131,6 +135,12 @@ def main() -> int:
         "--large", action="store_true", help="add 10^6 transitions and a 1000-episode pool"
     )
     p.add_argument("--only", default=None, help="comma-separated parts to run")
+    p.add_argument(
+        "--part-timeout",
+        type=float,
+        default=None,
+        help="stop a part after this many seconds and report that it did not finish",
+    )
     args = p.parse_args()
     global SCALE
     SCALE = args.scale
@@ -143,7 +153,7 @@ def main() -> int:
         return 0
     names = ["stats", "exact", "minibatch", "bc", "big_stats"]
     if args.large:
-        names += ["huge_stats", "pool_train"]
+        names += ["huge_stats", "pool_train_fixed", "pool_train"]
     if args.only:
         names = [n for n in args.only.split(",") if n]
     if {"stats", "exact", "minibatch", "bc"} & set(names):
@@ -155,22 +165,21 @@ def main() -> int:
     res = {}
     for name in names:
         env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
-        r = subprocess.run(
-            [
-                sys.executable,
-                __file__,
-                "--part",
-                name,
-                "--threads",
-                str(args.threads),
-                "--scale",
-                str(args.scale),
-            ],
-            capture_output=True,
-            text=True,
-            env=env,
-            check=False,
-        )
+        cmd = [sys.executable, __file__, "--part", name, "--threads", str(args.threads)]
+        try:
+            r = subprocess.run(
+                [*cmd, "--scale", str(args.scale)],
+                capture_output=True,
+                text=True,
+                env=env,
+                check=False,
+                timeout=args.part_timeout,
+            )
+        except subprocess.TimeoutExpired:
+            res[name] = {"n_steps": 0, "wall_s": args.part_timeout, "timed_out": True}
+            res[name]["peak_rss_mb"] = float("nan")
+            print(f"{name:10s} did not finish within {args.part_timeout:.0f} s", flush=True)
+            continue
         if r.returncode != 0:
             print(r.stderr, file=sys.stderr)
             return 1
@@ -190,9 +199,13 @@ def main() -> int:
         "big_stats": "statistics, 10^5 transitions",
         "huge_stats": "statistics, 10^6 transitions",
         "pool_train": "CKIL default training, 1000-episode CartPole pool",
+        "pool_train_fixed": "CKIL training at the fixed --scale, 1000-episode CartPole pool",
     }
     for name in names:
         r = res[name]
+        if r.get("timed_out"):
+            print(f"| {labels[name]} | – | > {r['wall_s']:.0f} (not finished) | – | – |")
+            continue
         data = f"{r.get('n_tuples', r['n_steps'])} {'tuples' if 'n_tuples' in r else 'steps'}"
         trunc = json.dumps(r.get("truncation")) if r.get("truncation") else "-"
         print(f"| {labels[name]} | {data} | {r['wall_s']:.1f} | {r['peak_rss_mb']:.0f} | {trunc} |")
@@ -207,7 +220,7 @@ def main() -> int:
         print(
             f"10^5-transition statistics: {big['wall_s']:.1f}s (target <= 60 s), peak RSS {big['peak_rss_mb']:.0f} MB (target <= 4096 MB)"
         )
-    if "huge_stats" in res:
+    if "huge_stats" in res and not res["huge_stats"].get("timed_out"):
         huge = res["huge_stats"]
         print(
             f"10^6-transition statistics: {huge['wall_s']:.1f}s (target <= 300 s), peak RSS {huge['peak_rss_mb']:.0f} MB (target <= 8192 MB)"
