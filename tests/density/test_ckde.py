@@ -376,3 +376,24 @@ def test_pointwise_densities_of_a_query_batch_by_brute_force():
         match=r"^a query \(s, a\) has zero kernel weight on every data tuple \(its action never occurs\)$",
     ):
         kde.transition_density(qs[:3], [0, 2, 1], qs2[:3])
+
+
+def test_auto_backend_warns_before_a_large_dense_computation(monkeypatch, caplog):
+    """``auto`` picks dense when the kernels reach >= 5 % of the data; above DENSE_WARN_N
+    tuples it says so (O(n^2)) once, naming the way out; a narrow kernel picks neighbors."""
+    from ckil.density import ckde
+
+    monkeypatch.setattr(ckde, "DENSE_WARN_N", 2_500)
+    s, a, s2, a2 = _data(n=3_000, d=2, c=2)
+    wide = ConditionalKDE(4.0).fit(s, a, s2, a2, 2)
+    with caplog.at_level("WARNING", logger="ckil.density"):
+        assert wide.choose_backend() == "dense"
+    (rec,) = caplog.records
+    assert "3000 tuples" in rec.getMessage() and "backend='neighbors'" in rec.getMessage()
+    caplog.clear()
+    narrow = ConditionalKDE(1e-4).fit(s, a, s2, a2, 2)
+    small = ConditionalKDE(4.0).fit(s[:2_000], a[:2_000], s2[:2_000], a2[:2_000], 2)
+    with caplog.at_level("WARNING", logger="ckil.density"):
+        assert narrow.choose_backend() == "neighbors"
+        assert small.choose_backend() == "dense"  # below the threshold: no warning
+    assert not caplog.records

@@ -39,6 +39,7 @@ Backends
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -52,6 +53,10 @@ from ckil.errors import CkilError, ConfigError, DataError
 __all__ = ["BalanceStatistics", "ConditionalKDE", "default_h3"]
 
 BACKENDS = ("auto", "dense", "neighbors")
+#: above this many tuples ``auto`` warns when it picks the O(n^2) dense backend
+DENSE_WARN_N = 50_000
+
+logger = logging.getLogger("ckil.density")
 BALANCE_POINTS = ("observed", "all_actions")
 
 
@@ -276,7 +281,18 @@ class ConditionalKDE:
         counts = cKDTree(self.next_states_).query_ball_point(
             self.next_states_[idx], r, return_length=True
         )
-        return "neighbors" if float(np.mean(counts)) < 0.05 * self.n_ else "dense"
+        if float(np.mean(counts)) < 0.05 * self.n_:
+            return "neighbors"
+        if self.n_ > DENSE_WARN_N:
+            logger.warning(
+                "ckde: the kernels reach %.0f%% of the %d tuples, so the statistics are computed "
+                "densely (%.2g kernel pairs, O(n^2); at this size this can take hours). "
+                "backend='neighbors' with max_neighbors bounds the cost, with truncation.",
+                100 * float(np.mean(counts)) / self.n_,
+                self.n_,
+                float(self.n_) ** 2,
+            )
+        return "dense"
 
     def balance_statistics(self, balance_points: str = "observed") -> BalanceStatistics:
         """A, B, C over the fitted tuples (balance points from their (s', a'), conditioning
