@@ -43,11 +43,17 @@ EXECUTION = {
 def test_groups_are_the_repeats_of_a_cell():
     runs = expand_runs(parse_config(SWEEP), [])
     groups = group_runs(runs)
-    assert len(runs) == 18 and len(groups) == 6
+    # bc and rcal batch: one task per (algorithm, tau) cell with its 3 repeats; DSFN does
+    # not batch, so each of its 6 runs is a task of its own (its row lands when it ends)
+    assert len(runs) == 18 and len(groups) == 4 + 6
     for g in groups:
+        if g[0].algo == "dsfn":
+            assert len(g) == 1
+            continue
         assert [s.repeat for s in g] == [0, 1, 2]
         assert len({(s.algo, s.tau, s.label) for s in g}) == 1
         assert len({s.train_seed for s in g}) == 3
+    assert sorted(s.run_id for g in groups for s in g) == sorted(s.run_id for s in runs)
     assert [len(g) for g in group_runs(runs, group=False)] == [1] * 18
 
 

@@ -306,11 +306,20 @@ class _Ungroupable(Exception):
 
 def group_runs(specs: list[RunSpec], group: bool = True) -> list[list[RunSpec]]:
     """The repeats of each cell together (runs whose specs differ only in the repeat and the
-    seeds it implies), in the order of their first run; ``group=False``: one run each."""
+    seeds it implies), in the order of their first run; ``group=False``: one run each.
+
+    A learner that cannot batch (``batchable = False``, e.g. DSFN) gets one task per run:
+    grouped, its repeats would only run one after the other inside one task, their rows
+    landing together at its end, so an interrupt would lose every finished repeat."""
     if not group:
         return [[s] for s in specs]
+    from ckil.algorithms import get_learner_class
+
     cells: dict[str, list[RunSpec]] = {}
     for s in specs:
+        if not get_learner_class(s.algo).batchable:
+            cells[s.run_id] = [s]
+            continue
         d = s.to_dict()
         for k in ("run_id", "repeat", "data_seed", "train_seed"):
             d.pop(k)
@@ -694,7 +703,14 @@ def _run_processes(
                     finish(row, blob)
                 remove_task_checkpoints(specs, checkpoints)
     except BaseException:
+        # Ctrl-C (or any error): stop now. Without the terminate, the interpreter's exit
+        # would wait for every worker to finish its task (hours for a long one); the
+        # finished rows are already in the store and a task's progress is in its checkpoint.
+        procs = list((getattr(ex, "_processes", None) or {}).values())
         ex.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            with contextlib.suppress(Exception):
+                p.terminate()
         raise
     ex.shutdown(wait=True)
 
