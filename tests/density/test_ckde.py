@@ -397,3 +397,22 @@ def test_auto_backend_warns_before_a_large_dense_computation(monkeypatch, caplog
         assert narrow.choose_backend() == "neighbors"
         assert small.choose_backend() == "dense"  # below the threshold: no warning
     assert not caplog.records
+
+
+def test_device_auto_is_cuda_when_available_else_cpu():
+    """``device="auto"`` computes the dense statistics where CUDA is, else on the CPU, with
+    the CPU's numbers; an explicit CUDA device without CUDA is a clear error."""
+    s, a, s2, a2 = _data(n=12)
+    cpu = ConditionalKDE(0.5, backend="dense", device="cpu").fit(s, a, s2, a2, 3)
+    auto = ConditionalKDE(0.5, backend="dense", device="auto").fit(s, a, s2, a2, 3)
+    want = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    assert auto._torch_device() == want
+    st, ref = auto.balance_statistics("observed"), cpu.balance_statistics("observed")
+    for got, exp in ((st.A, ref.A), (st.B, ref.B), (st.C, ref.C)):
+        np.testing.assert_allclose(got, exp, rtol=1e-9)
+    if not torch.cuda.is_available():
+        kde = ConditionalKDE(0.5, backend="dense", device="cuda:0").fit(s, a, s2, a2, 3)
+        with pytest.raises(
+            ConfigError, match=r"^device 'cuda:0' requested but no CUDA device is available$"
+        ):
+            kde.balance_statistics("observed")
