@@ -416,3 +416,19 @@ def test_device_auto_is_cuda_when_available_else_cpu():
             ConfigError, match=r"^device 'cuda:0' requested but no CUDA device is available$"
         ):
             kde.balance_statistics("observed")
+
+
+@pytest.mark.parametrize("backend", ["dense", "neighbors"])
+def test_an_action_that_never_comes_next_against_brute_force(backend):
+    """The expert never takes the last action as a next action a' (n_actions = 3, a' in
+    {0, 1}): the statistics of every balance point, that action's included, are the brute
+    force's."""
+    s, a, s2, _ = _data(n=12, seed=6)
+    a2 = np.random.default_rng(6).integers(2, size=12)
+    kde = ConditionalKDE(
+        0.5, 0.8, 0.3, action_kernel="aitchison_aitken", backend=backend, tol=1e-300
+    )
+    st = kde.fit(s, a, s2, a2, 3).balance_statistics("all_actions")
+    A, B, C = brute_force(s, a, s2, a2, 0.5, 0.8, 0.3, "aitchison_aitken", True, "all_actions", 3)
+    for got, want in ((st.A, A), (st.B, B), (st.C, C)):
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-12 * np.abs(want).max())
