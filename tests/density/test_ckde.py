@@ -352,6 +352,9 @@ def test_pointwise_densities_of_a_query_batch_by_brute_force():
         return lk.max() + np.log(np.exp(lk - lk.max()).sum()) - 1.5 * math.log(2 * math.pi * h3)
 
     want_log_t = [log_t(qs[q], qa[q], qs2[q]) for q in range(5)]
+    # Row blocks of one query (max_block = n) only bound memory: the same numbers.
+    small = ConditionalKDE(h1, h2, h3, max_block=14).fit(s, a, s2, a2, 3)
+    np.testing.assert_allclose(small.log_transition_density(qs, qa, qs2), want_log_t, rtol=1e-10)
     got = kde.log_transition_density(qs, qa[:, None], qs2)
     np.testing.assert_allclose(got, want_log_t, rtol=1e-10)
     assert want_log_t[4] < -1000  # T-hat itself underflows there
@@ -370,6 +373,8 @@ def test_pointwise_densities_of_a_query_batch_by_brute_force():
         for q in range(4)
     ]
     np.testing.assert_allclose(kde.joint_density(qs[:4], qa[:4], qs2[:4], qa2[:4]), p, rtol=1e-10)
+    column = np.array(qa2[:4])[:, None]
+    np.testing.assert_allclose(kde.joint_density(qs[:4], qa[:4], qs2[:4], column), p, rtol=1e-10)
     assert kde.transition_density(qs[1], 1, qs2[1])[0] == pytest.approx(t[1], rel=1e-12)
     with pytest.raises(
         CkilError,
