@@ -275,7 +275,7 @@ def test_neighbors_backend_counts_its_stored_entries_by_hand(h3):
     of conditioning states within h2's radius sqrt(2 h ln(1/tol)), with equal actions under
     the indicator kernel), S1's (next states within h1's radius), K3's when h3 != h1 (within
     h3's), and T = K3 W^T's (j, i with some l linking them); 300 balance points make two row
-    blocks. The dense backend reports n_j * n_i."""
+    blocks. The dense backend reports n_j * n_i (n_j = 2n with every action)."""
     rng = np.random.default_rng(4)
     n, tol, h1, h2 = 300, 1e-6, 0.05, 0.03
     s = rng.uniform(-1, 1, (n, 2))
@@ -295,10 +295,8 @@ def test_neighbors_backend_counts_its_stored_entries_by_hand(h3):
     assert 0 < t.sum() < n * n  # sparse, and not trivially so
     assert (st.backend, st.nnz) == ("neighbors", want)
     dense = ConditionalKDE(h1, h2, h3, backend="dense").fit(s, a, s2, a2, 2)
-    assert (
-        dense.balance_statistics("observed").backend,
-        dense.balance_statistics("observed").nnz,
-    ) == ("dense", n * n)
+    observed, every = dense.balance_statistics("observed"), dense.balance_statistics("all_actions")
+    assert (observed.backend, observed.nnz, every.nnz) == ("dense", n * n, 2 * n * n)
 
 
 def test_neighbour_cap_with_repeated_states_keeps_every_row():
@@ -437,3 +435,25 @@ def test_an_action_that_never_comes_next_against_brute_force(backend):
     A, B, C = brute_force(s, a, s2, a2, 0.5, 0.8, 0.3, "aitchison_aitken", True, "all_actions", 3)
     for got, want in ((st.A, A), (st.B, B), (st.C, C)):
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-12 * np.abs(want).max())
+
+
+def test_overflowing_kernel_constants_are_refused_with_the_remedies():
+    """Normalised kernels at h = 1e-10 in 40 dimensions: (2 pi h)^(-20) ~ 1e189, whose square
+    overflows float64: ``balance_statistics`` refuses, counting the non-finite points of the
+    first such statistic and naming the two remedies."""
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=(6, 40))
+    s2 = s + 0.1 * rng.normal(size=(6, 40))
+    kde = ConditionalKDE(1e-10, backend="dense").fit(
+        s, [0, 1, 0, 1, 0, 1], s2, [1, 0, 0, 1, 1, 0], 2
+    )
+    msg = (
+        r"^CKDE statistic A is not finite \(inf/NaN in 6 of 6 points\): the kernel normalising "
+        r"constants overflow float64; use a larger bandwidth or normalize_kernels=False$"
+    )
+    with pytest.raises(CkilError, match=msg):
+        kde.balance_statistics("observed")
+    fine = ConditionalKDE(1e-10, normalize=False, backend="dense").fit(
+        s, [0, 1, 0, 1, 0, 1], s2, [1, 0, 0, 1, 1, 0], 2
+    )
+    assert np.isfinite(fine.balance_statistics("observed").A).all()
