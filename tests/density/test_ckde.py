@@ -457,3 +457,25 @@ def test_overflowing_kernel_constants_are_refused_with_the_remedies():
         s, [0, 1, 0, 1, 0, 1], s2, [1, 0, 0, 1, 1, 0], 2
     )
     assert np.isfinite(fine.balance_statistics("observed").A).all()
+
+
+def test_auto_backend_rule():
+    """``backend="auto"``: dense up to 2000 tuples; above that, the neighbours backend when the
+    balance states have on average fewer than 5% of the next states within the largest
+    kernel's truncation radius sqrt(2 h ln(1/tol)), dense otherwise. Here clusters 100 apart
+    of points 0.01 apart: h1 = 1e-6 reaches no other point (radius 0.007), h2 = 1 the whole
+    cluster (7.4), so each point counts its cluster's size. An explicit backend is kept."""
+
+    def fitted(n_clusters, size, backend="auto"):
+        x = np.repeat(100.0 * np.arange(n_clusters), size) + 0.01 * np.tile(
+            np.arange(size), n_clusters
+        )
+        x = np.stack([x, np.zeros_like(x)], 1)
+        a = np.arange(len(x)) % 2
+        return ConditionalKDE(1e-6, 1.0, backend=backend).fit(x, a, x, 1 - a, 2)
+
+    assert fitted(40, 50).choose_backend() == "dense"  # n = 2000, sparse as it is
+    assert fitted(21, 100).choose_backend() == "neighbors"  # n = 2100: 100 < 5% of n = 105
+    assert fitted(20, 104).choose_backend() == "dense"  # n = 2080: 104 is not below 104
+    assert fitted(21, 100, backend="dense").choose_backend() == "dense"
+    assert fitted(2, 3, backend="neighbors").choose_backend() == "neighbors"
