@@ -475,6 +475,7 @@ def test_auto_backend_rule():
         return ConditionalKDE(1e-6, 1.0, backend=backend).fit(x, a, x, 1 - a, 2)
 
     assert fitted(40, 50).choose_backend() == "dense"  # n = 2000, sparse as it is
+    assert fitted(69, 29).choose_backend() == "neighbors"  # n = 2001
     assert fitted(21, 100).choose_backend() == "neighbors"  # n = 2100: 100 < 5% of n = 105
     assert fitted(20, 104).choose_backend() == "dense"  # n = 2080: 104 is not below 104
     assert fitted(21, 100, backend="dense").choose_backend() == "dense"
