@@ -297,6 +297,8 @@ def test_neighbors_backend_counts_its_stored_entries_by_hand(h3):
     dense = ConditionalKDE(h1, h2, h3, backend="dense").fit(s, a, s2, a2, 2)
     observed, every = dense.balance_statistics("observed"), dense.balance_statistics("all_actions")
     assert (observed.backend, observed.nnz, every.nnz) == ("dense", n * n, 2 * n * n)
+    # the truncation report: the neighbours backend's settings, nothing for the exact dense one
+    assert kde.truncation_ == {"tol": tol, "max_neighbors": None} and dense.truncation_ == {}
 
 
 def test_neighbour_cap_with_repeated_states_keeps_every_row():
@@ -480,3 +482,19 @@ def test_auto_backend_rule():
     assert fitted(20, 104).choose_backend() == "dense"  # n = 2080: 104 is not below 104
     assert fitted(21, 100, backend="dense").choose_backend() == "dense"
     assert fitted(2, 3, backend="neighbors").choose_backend() == "neighbors"
+
+
+def test_no_dense_warning_at_exactly_the_threshold(monkeypatch, caplog):
+    """The O(n^2) warning is for more than DENSE_WARN_N tuples, not for exactly that many;
+    an unknown balance layout is refused, naming the choices."""
+    from ckil.density import ckde
+
+    s, a, s2, a2 = _data(n=3_000, d=2, c=2)
+    monkeypatch.setattr(ckde, "DENSE_WARN_N", 3_000)
+    with caplog.at_level("WARNING", logger="ckil.density"):
+        assert ConditionalKDE(4.0).fit(s, a, s2, a2, 2).choose_backend() == "dense"
+    assert not caplog.records
+    kde = ConditionalKDE(0.5).fit(s[:5], a[:5], s2[:5], a2[:5], 2)
+    msg = r"^balance_points must be one of observed, all_actions, got 'every'$"
+    with pytest.raises(ConfigError, match=msg):
+        kde.balance_statistics("every")
