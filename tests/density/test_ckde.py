@@ -498,3 +498,41 @@ def test_no_dense_warning_at_exactly_the_threshold(monkeypatch, caplog):
     msg = r"^balance_points must be one of observed, all_actions, got 'every'$"
     with pytest.raises(ConfigError, match=msg):
         kde.balance_statistics("every")
+
+
+def test_fit_converts_its_inputs_and_checks_their_shapes():
+    """float32 states (Gymnasium's observations) and actions as float columns give the
+    float64 / integer-vector numbers exactly; states that are not (n, d), next states of
+    another shape, no tuples and mismatched lengths are refused, each naming the shapes."""
+    s, a, s2, a2 = _data(n=12, d=3, c=2, seed=7)
+    s32, s2_32 = s.astype(np.float32), s2.astype(np.float32)
+    ref = ConditionalKDE(0.5).fit(s32.astype(np.float64), a, s2_32.astype(np.float64), a2, 2)
+    got = ConditionalKDE(0.5).fit(
+        s32, a.astype(np.float64)[:, None], s2_32, a2.astype(np.float64)[:, None], 2
+    )
+    q, q2 = s[:4] + 0.05, s2[:4] - 0.05
+    np.testing.assert_array_equal(
+        got.log_transition_density(q, a[:4], q2), ref.log_transition_density(q, a[:4], q2)
+    )
+    for layout in ("observed", "all_actions"):
+        st, want = got.balance_statistics(layout), ref.balance_statistics(layout)
+        np.testing.assert_allclose(st.A, want.A, rtol=1e-12)
+        np.testing.assert_allclose(st.C, want.C, rtol=1e-12)
+    kde = ConditionalKDE(0.5)
+    with pytest.raises(
+        DataError, match=r"^states and next_states must both be \(n, d\); got \(12,\) and \(12,\)$"
+    ):
+        kde.fit(s[:, 0], a, s2[:, 0], a2, 2)
+    with pytest.raises(
+        DataError,
+        match=r"^states and next_states must both be \(n, d\); got \(12, 3\) and \(12, 2\)$",
+    ):
+        kde.fit(s, a, s2[:, :2], a2, 2)
+    with pytest.raises(
+        DataError, match=r"^ConditionalKDE.fit needs at least one \(s, a, s', a'\) tuple$"
+    ):
+        kde.fit(s[:0], a[:0], s2[:0], a2[:0], 2)
+    with pytest.raises(
+        DataError, match=r"^length mismatch: 12 states, 11 actions, 12 next actions$"
+    ):
+        kde.fit(s, a[:11], s2, a2, 2)
