@@ -536,3 +536,13 @@ def test_fit_converts_its_inputs_and_checks_their_shapes():
         DataError, match=r"^length mismatch: 12 states, 11 actions, 12 next actions$"
     ):
         kde.fit(s, a[:11], s2, a2, 2)
+    with pytest.raises(DataError, match=r"^states contain NaN or inf$"):
+        kde.fit(np.where(s > 1, np.inf, s), a, s2, a2, 2)
+    msg = r"^next_actions contain -1: pass only tuples whose next action is known$"
+    with pytest.raises(DataError, match=msg):
+        kde.fit(s, a, s2, np.where(a2 == 1, -1, a2), 2)
+    msg = r"^backend must be one of auto, dense, neighbors, got 'sparse'$"
+    with pytest.raises(ConfigError, match=msg):
+        ConditionalKDE(0.5, backend="sparse").fit(s, a, s2, a2, 2)
+    with pytest.raises(ConfigError, match=r"^tol must be in \(0, 1\), got 1.0$"):
+        ConditionalKDE(0.5, tol=1.0).fit(s, a, s2, a2, 2)
