@@ -544,5 +544,11 @@ def test_fit_converts_its_inputs_and_checks_their_shapes():
     msg = r"^backend must be one of auto, dense, neighbors, got 'sparse'$"
     with pytest.raises(ConfigError, match=msg):
         ConditionalKDE(0.5, backend="sparse").fit(s, a, s2, a2, 2)
-    with pytest.raises(ConfigError, match=r"^tol must be in \(0, 1\), got 1.0$"):
-        ConditionalKDE(0.5, tol=1.0).fit(s, a, s2, a2, 2)
+    for tol in (0.0, 1.0):
+        with pytest.raises(ConfigError, match=rf"^tol must be in \(0, 1\), got {tol}$"):
+            ConditionalKDE(0.5, tol=tol).fit(s, a, s2, a2, 2)
+    for h, name in (((0.0, None), "h1"), ((0.5, -1.0), "h2")):
+        msg = rf"^bandwidth {name} must be a positive number, got {min(x for x in h if x is not None)}$"
+        with pytest.raises(ConfigError, match=msg):
+            ConditionalKDE(*h).fit(s, a, s2, a2, 2)
+    assert ConditionalKDE(0.5).fit(s, a, s2, a2).n_actions_ == 2  # inferred: largest action + 1
