@@ -547,7 +547,7 @@ def test_fit_converts_its_inputs_and_checks_their_shapes():
     for tol in (0.0, 1.0):
         with pytest.raises(ConfigError, match=rf"^tol must be in \(0, 1\), got {tol}$"):
             ConditionalKDE(0.5, tol=tol).fit(s, a, s2, a2, 2)
-    for h, name in (((0.0, None), "h1"), ((0.5, -1.0), "h2")):
+    for h, name in (((0.0, None), "h1"), ((0.5, -1.0), "h2"), ((0.5, None, -2.0), "h3")):
         msg = rf"^bandwidth {name} must be a positive number, got {min(x for x in h if x is not None)}$"
         with pytest.raises(ConfigError, match=msg):
             ConditionalKDE(*h).fit(s, a, s2, a2, 2)
