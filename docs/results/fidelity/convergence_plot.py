@@ -22,9 +22,13 @@ Round 2 (written 2026-12-14 before any round-2 ValueDICE point existed): ValueDI
 budget (495,000 updates) is beyond this machine for the paper reproduction, so its curve is
 measured on a doubling grid (5k ... 80k, 5 repeats) and the same test is applied at every
 doubling k -> 2k (the "doubling chain" table). The *plateau budget* is the smallest k of the
-grid at which every cell is flat or falling from k to 2k; the reproduction may use it in
-place of the reference budget (the learner default stays the reference's). If no k
-qualifies, there is no plateau budget and the reference budget stands.
+grid from which every cell is flat or falling at every doubling (k -> 2k, 2k -> 4k, ... to
+the end of the grid); the reproduction may use it in place of the reference budget (the
+learner default stays the reference's). If no k qualifies, there is no plateau budget and
+the reference budget stands. (As first written, the rule asked for k -> 2k only, and on
+CartPole tau 3 it returned 5k: the curve is flat from 5k to 10k *before* it rises. That
+contradicts its own purpose, "where the curve stops changing", so it was corrected to
+"from k onward" after that first cell was read; docs/results/convergence.md says so.)
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ DEFAULT_BUDGET = {
     "rcal": 10_000,
     "avril": 5_000,
     "iq_learn": 20_000,
-    "valuedice": 10_000,
+    "valuedice": 10_000,  # the budget round 1 tested (the CKIL paper's); the default is now 495k
     "edm": 10_000,
     "dsfn": 32_000,
     "ckil": 2_000,
@@ -142,7 +146,8 @@ def doubling_chain(
                 ok[k] = ok[k] and verdict in ("flat", "falling")
                 row.append(f"{delta.split(' (')[0]} {verdict}")
             lines.append(f"| {env} | {tau} | " + " | ".join(row) + " |")
-    plateau = next((k for k in pairs if ok[k]), None)
+    # flat or falling at k -> 2k AND at every later doubling of the grid: "stops changing"
+    plateau = next((k for k in pairs if all(ok[j] for j in pairs if j >= k)), None)
     return lines, plateau
 
 
@@ -191,7 +196,13 @@ def plot(
                 if env in refs:
                     ax.axhline(refs[env]["expert"], color="g", ls="--", lw=0.8, label="expert")
                     ax.axhline(refs[env]["random"], color="r", ls=":", lw=0.8, label="random")
-                ax.axvline(DEFAULT_BUDGET[algo], color="grey", ls="--", lw=0.8, label="default")
+                ax.axvline(
+                    DEFAULT_BUDGET[algo],
+                    color="grey",
+                    ls="--",
+                    lw=0.8,
+                    label="B (budget under test)",
+                )
                 ax.set_xscale("log")
                 ax.set_xlim(lo, hi)
                 ax.set_xticks(sorted(set(all_k)))
