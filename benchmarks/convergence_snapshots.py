@@ -1,6 +1,6 @@
 """Budget curves from one long run per cell, read at snapshots (issue 12, item 3).
 
-    OMP_NUM_THREADS=1 python benchmarks/convergence_snapshots.py CONFIG.toml RESULTS.jsonl [--algos A,B]
+    OMP_NUM_THREADS=1 python benchmarks/convergence_snapshots.py CONFIG.toml RESULTS.jsonl [--algos A,B] [--only KEY=V1,V2]
 
 A budget sweep (``ablation`` on ``steps``) trains one run per budget. For a learner whose
 training has no schedule that depends on the total number of updates, the policy after k
@@ -14,6 +14,11 @@ evaluation; ``ckil bench`` on the same config then finds those runs done), plus
 ``"snapshot": {"trained_steps": K, "read_after": k}``. ``train_wall_s`` is the time the long
 run took to reach k updates (per run). Resumable: a cell whose rows are all present is
 skipped; a cell with some rows missing is trained again and only the missing rows are written.
+
+``--only`` selects a slice of the sweep as ``ckil bench --only`` does (KEY: experiment, env,
+tau, label, algorithm). The results file is locked while the script runs, so two slices run
+side by side write to two files; their rows keep their run ids, and appending one file's run
+rows to the other merges them.
 
 ``tests/bench/test_convergence_snapshots.py`` checks the premise for every learner the
 script accepts: the snapshot at k equals the policy of a fit with ``steps = k``.
@@ -30,7 +35,14 @@ from collections.abc import Sequence
 from typing import Any
 
 from ckil.algorithms.base import FitResult, Learner, TrainingLog, build_config, config_to_dict
-from ckil.bench.config import RunSpec, expand_runs, load_config, stable_hash
+from ckil.bench.config import (
+    RunSpec,
+    expand_runs,
+    load_config,
+    parse_selection,
+    select_runs,
+    stable_hash,
+)
 
 #: learners with one training stage of ``steps`` updates and no schedule over the total
 SNAPSHOT_ALGOS = ("bc", "rcal", "avril", "iq_learn", "valuedice", "edm")
@@ -122,14 +134,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("config")
     ap.add_argument("results")
     ap.add_argument("--algos", default="", help="only these algorithms (comma-separated)")
+    ap.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2",
+        help="only this slice of the sweep (repeatable; as ckil bench --only)",
+    )
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     log = logging.getLogger("convergence_snapshots")
     cfg = load_config(args.config)
     only = {a for a in args.algos.split(",") if a}
-    specs = [
-        s for s in expand_runs(cfg) if s.algo in SNAPSHOT_ALGOS and (not only or s.algo in only)
-    ]
+    try:
+        runs = select_runs(expand_runs(cfg), parse_selection(args.only))
+    except ValueError as err:
+        raise SystemExit(f"convergence_snapshots: error: {err}") from None
+    specs = [s for s in runs if s.algo in SNAPSHOT_ALGOS and (not only or s.algo in only)]
     if any(s.ablation is None or s.ablation["param"] != "steps" for s in specs):
         raise SystemExit("every run of the config must be an ablation on 'steps'")
     cells: dict[str, list[RunSpec]] = {}

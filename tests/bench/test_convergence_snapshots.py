@@ -78,3 +78,46 @@ def test_snapshot_runs_that_fit_many_batches_apart(cartpole_demos):
                 snap.policy.scores(probe), ref.policy.scores(probe), rtol=1e-6, atol=1e-7
             )
             assert snap.policy.config == ref.policy.config
+
+
+SWEEP_TOML = """
+name = "snap"
+seed = 0
+repeats = 2
+taus = [1, 2]
+eval_episodes = 2
+eval_n_envs = 2
+save_policies = false
+algorithms = ["bc"]
+
+[pool]
+expert = "heuristic"
+size = 4
+
+[[experiments]]
+name = "budget"
+envs = ["CartPole-v1"]
+ablation = { algo = "bc", label = "bc", param = "steps", values = [5, 11] }
+"""
+
+
+def test_main_trains_only_the_selected_slice_with_the_sweeps_run_ids(bench_env):
+    from ckil.bench import read_rows
+    from ckil.bench.config import expand_runs, load_config
+
+    (bench_env / "snap.toml").write_text(SWEEP_TOML)
+    assert snapshots.main(["snap.toml", "a.jsonl", "--only", "tau=2"]) == 0
+    runs = expand_runs(load_config("snap.toml"))
+    want = {s.run_id: s for s in runs if s.tau == 2}
+    got = [r for r in read_rows("a.jsonl") if r.get("type") == "run"]
+    # every run of the slice, once, under the id `ckil bench` gives it; nothing else
+    assert sorted(r["run_id"] for r in got) == sorted(want) and len(want) == 4
+    for r in got:
+        s = want[r["run_id"]]
+        assert r["status"] == "ok" and r["tau"] == 2 and r["repeat"] == s.repeat
+        assert r["snapshot"] == {"trained_steps": 11, "read_after": s.ablation["value"]}
+    # resumable: the same slice again trains nothing and writes no row
+    assert snapshots.main(["snap.toml", "a.jsonl", "--only", "tau=2"]) == 0
+    assert len([r for r in read_rows("a.jsonl") if r.get("type") == "run"]) == 4
+    with pytest.raises(SystemExit, match="tau=4 matches no run"):
+        snapshots.main(["snap.toml", "a.jsonl", "--only", "tau=4"])
