@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 import re
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -124,25 +124,47 @@ def aggregate(
 # --------------------------------------------------------------------------- plotting
 
 
+#: the paper's curve drawn beside one of ours: (our label, the paper's name, {tau: value})
+PaperCurve = tuple[str, str, dict[int, float]]
+
+
 def _curve(
     ax: Any,
     agg: dict[str, dict[int, dict[str, float]]],
     order: list[str],
     refs: dict[str, Any] | None,
     ylabel: str,
+    paper_curves: Sequence[PaperCurve] = (),
 ) -> None:
+    """Our mean against tau (band: std over repeats) per label; each of ``paper_curves``
+    dashed with open markers in the colour of the label it belongs to."""
     colors = pyplot().get_cmap("tab10")
     taus: set[int] = set()
+    color_of: dict[str, Any] = {}
     for i, label in enumerate(order):
         pts = agg[label]
         x = np.array(sorted(pts))
         taus.update(x.tolist())
         m = np.array([pts[t]["mean"] for t in x])
         s = np.array([pts[t]["std"] for t in x])
-        c = colors(i % 10)
+        c = color_of[label] = colors(i % 10)
         n = min(pts[t]["n"] for t in x)
         ax.plot(x, m, marker="o", ms=4, color=c, label=f"{label} ({n} repeats)")
         ax.fill_between(x, m - s, m + s, color=c, alpha=0.18, linewidth=0)
+    for label, name, values in paper_curves:
+        x = np.array(sorted(values))
+        taus.update(x.tolist())
+        ax.plot(
+            x,
+            [values[t] for t in x],
+            ls=(0, (4, 2)),
+            marker="D",
+            ms=5,
+            mfc="none",
+            lw=1.2,
+            color=color_of.get(label, "black"),
+            label=f"paper: {name}",
+        )
     for level, color in (("expert", "black"), ("random", "gray")):
         v = (refs or {}).get(level)
         if v is not None:
@@ -159,12 +181,20 @@ def _returns_plot(
     agg: dict[str, dict[int, dict[str, float]]],
     refs: dict[str, Any] | None,
     n_eval: int,
+    paper_curves: Sequence[PaperCurve] = (),
 ) -> None:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 4.6))
     _curve(
-        ax, agg, sorted(agg), refs, f"mean return per episode\n(over {n_eval} evaluation episodes)"
+        ax,
+        agg,
+        sorted(agg),
+        refs,
+        f"mean return per episode\n(over {n_eval} evaluation episodes)",
+        paper_curves,
     )
+    if paper_curves:
+        title += "\ndashed, open diamonds: the paper's values"
     ax.set_title(title + " · band: ±1 std over repeats", fontsize=10)
     ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), framealpha=0.85)
     save_and_close(fig, path)
@@ -181,12 +211,14 @@ def _metrics_plot(
     metrics: dict[str, dict[str, dict[int, dict[str, float]]]],
     refs: dict[str, Any] | None,
     n_eval: int,
+    paper_curves: Sequence[PaperCurve] = (),
 ) -> None:
-    """Return against τ, and one more panel per recorded metric (the metric panels first)."""
+    """Return against τ, and one more panel per recorded metric (the metric panels first);
+    ``paper_curves`` are drawn on the return panel."""
     plt = pyplot()
     panels = [m for m, a in metrics.items() if a]
     if not panels:
-        _returns_plot(path, title, agg_ret, refs, n_eval)
+        _returns_plot(path, title, agg_ret, refs, n_eval, paper_curves)
         return
     fig, axes = plt.subplots(1, len(panels) + 1, figsize=(6 * (len(panels) + 1), 4.6))
     for k, (ax, m) in enumerate(zip(axes, panels, strict=False)):
@@ -200,6 +232,7 @@ def _metrics_plot(
         sorted(agg_ret),
         refs,
         f"mean return per episode\n(over {n_eval} evaluation episodes)",
+        paper_curves,
     )
     ax.set_title(f"({chr(97 + len(panels))}) return (higher is better)", fontsize=10)
     ax.legend(fontsize=8)
@@ -600,6 +633,24 @@ _Agg = dict[str, dict[int, dict[str, float]]]
 _Table = Callable[[str, str, list[dict[str, Any]], _Agg, dict[str, _Agg], Any], list[str]]
 
 
+def _paper_curves(kind: str, env: str, variant: str, rs: list[dict[str, Any]]) -> list[PaperCurve]:
+    """The paper's Figure 1 curves (or Table 2 means) of the methods a group has, each drawn
+    in the colour of our label of the same method (the label named like the algorithm, e.g.
+    ``ckil`` rather than ``ckil[paper]``, when there is one)."""
+    if kind == "figure1" and env in paper.FIGURE1:
+        source = paper.FIGURE1[env]
+    elif kind == "table2" and (env, variant) == (paper.TABLE2_ENV, paper.TABLE2_VARIANT):
+        source = {c: {t: mv[0] for t, mv in v.items()} for c, v in paper.TABLE2.items()}
+    else:
+        return []
+    owner: dict[str, str] = {}
+    for label, algo in sorted(_algo_of(rs).items(), key=lambda kv: (kv[0] != kv[1], kv[0])):
+        col = paper.paper_column(algo)
+        if col is not None and col in source:
+            owner.setdefault(col, label)
+    return [(label, col, source[col]) for col, label in sorted(owner.items())]
+
+
 def _paper_subsections(
     ctx: ReportContext, kind: str, prefix: str, table: _Table, metric: str | None = None
 ) -> list[str]:
@@ -613,7 +664,9 @@ def _paper_subsections(
             metrics = {metric: aggregate(m_runs, metric)} if m_runs else {}
         path = ctx.out / _fig_name(prefix, _group_name(exp, env, variant))
         n_eval = max(r["eval"]["n_episodes"] for r in rs)
-        _metrics_plot(path, _group_title(exp, env, variant, desc), agg, metrics, refs, n_eval)
+        curves = _paper_curves(kind, env, variant, rs)
+        title = _group_title(exp, env, variant, desc)
+        _metrics_plot(path, title, agg, metrics, refs, n_eval, curves)
         ctx.figures.append(path.name)
         heading = f"### {env}: {exp}" + (f" ({variant})" if kind in ("figure1", "table2") else "")
         sect += [heading, "", desc, "", f"![{path.name}]({path.name})", ""]
