@@ -9,7 +9,7 @@ defaults, with the number of updates scaled by ``--steps-scale`` (1 = the defaul
 values keep the script affordable on a shared machine, and the ratio of two equally scaled
 loops does not depend on the scale beyond the fixed set-up costs). The script prints a
 table of the wall times and ``batched_s / sequential_s`` (targets: <= 0.25 for bc, rcal,
-iq_learn, avril and ckil; <= 0.5 for edm and valuedice; dsfn is not batched), and, with
+iq_learn, avril and ckil; <= 0.5 for edm, valuedice and dsfn), and, with
 ``--json``, one object ``{"algorithms": {name: {"sequential_s", "batched_s", "ratio",
 "per_run_sequential_s", "per_run_batched_s"}}, "engine_overhead": {...}, "load": ...}``.
 

@@ -25,7 +25,7 @@ SMALL: dict[str, dict[str, object]] = {
     # all runs trained in one batched model, then the final fits
     "ckil_select": {"steps": 20, "batch_size": 16, "scale_grid": (1.0, 0.1, 0.01)},
 }
-NOT_BATCHED = {"dsfn", "ckil_tabular", "bc_tabular"}  # see their docstrings
+NOT_BATCHED = {"ckil_tabular", "bc_tabular"}  # see their docstrings
 
 
 def _datasets(demos: Dataset) -> list:
@@ -89,14 +89,18 @@ def test_every_algorithm_is_batched_or_says_why():
 
 
 def test_unbatched_fit_many_is_sequential_fits(cartpole_demos):
-    small = {"rounds": 1, "pretrain_steps": 10, "sf_steps": 10, "dqn_steps": 10}
-    many = make_learner("dsfn", **small).fit_many([cartpole_demos] * 2, [0, 1])
-    for seed, res in zip([0, 1], many):
-        alone = make_learner("dsfn", **small, seed=seed).fit(cartpole_demos)
-        s, _ = cartpole_demos.all_states_actions()
+    data = [to_transitions(cartpole_demos, stride=s) for s in (1, 3)]
+    many = make_learner("ckil_tabular", bins=4, steps=20).fit_many(data, [0, 1])
+    s, _ = cartpole_demos.all_states_actions()
+    for seed, d, res in zip([0, 1], data, many):
+        alone = make_learner("ckil_tabular", bins=4, steps=20, seed=seed).fit(d)
+        assert "batched_runs" not in res.log.info
         np.testing.assert_array_equal(
             res.policy.action_probabilities(s), alone.policy.action_probabilities(s)
         )
+    assert not np.array_equal(  # the two fits are of their own data
+        many[0].policy.action_probabilities(s), many[1].policy.action_probabilities(s)
+    )
 
 
 def test_fit_many_defaults_and_errors(cartpole_demos):

@@ -138,28 +138,90 @@ def test_max_margin_of_two_policies_by_hand():
     np.testing.assert_allclose(lam0, [0.5, 0.5], atol=1e-6)
 
 
-def test_pretraining_update_returns_its_batch_losses(cartpole):
-    """One feature pre-training update returns the cross-entropy of the policy head and the
-    MSE of the next-state head on its batch (before the step), under their log names."""
+def test_pretraining_update_returns_each_runs_batch_losses(cartpole):
+    """One feature pre-training update of two runs (different data) returns, per run, the
+    cross-entropy of its policy head and the MSE of its next-state head on its own batch
+    (before the step), under their log names, computed from that run's networks alone."""
     import torch.nn.functional as F
 
     from ckil.algorithms.engine import Runs
     from ckil.data import to_transitions
 
     learner = make_learner("dsfn", **TINY)
-    cfg, runs = learner.config, Runs((0,))
-    state = learner.init_state([to_transitions(cartpole)], cfg, runs)
+    cfg, runs = learner.config, Runs((0, 1))
+    data = [to_transitions(cartpole), to_transitions(cartpole, stride=2, offset=1)]
+    state = learner.init_state(data, cfg, runs)
     stage = next(iter(learner.stages(state, cfg)))
     batch = stage.data.sample(runs.rngs, stage.batch_size)
-    idx = batch["i"][0]
+    want = []
     with torch.no_grad():
-        h = state.feat.trunk(state.s[idx])
-        ce = F.cross_entropy(state.feat.policy_head(h), state.a[idx]).item()
-        mse = ((state.feat.next_head(h) - state.s2[idx]) ** 2).mean().item()
+        for r, d in enumerate(data):
+            idx = batch["i"][r]
+            assert int(idx.max()) < len(d)  # run r draws from its own rows only
+            s = (
+                torch.as_tensor(d.states, dtype=torch.float32)
+                - torch.as_tensor(state.means[r], dtype=torch.float32)
+            ) / torch.as_tensor(state.stds[r], dtype=torch.float32)
+            s2 = (
+                torch.as_tensor(d.next_states, dtype=torch.float32)
+                - torch.as_tensor(state.means[r], dtype=torch.float32)
+            ) / torch.as_tensor(state.stds[r], dtype=torch.float32)
+            h = torch.tanh(state.feat.trunk.module(r)(s[idx]))
+            ce = F.cross_entropy(
+                state.feat.policy_head.module(r)(h), torch.as_tensor(d.actions)[idx]
+            ).item()
+            mse = ((state.feat.next_head.module(r)(h) - s2[idx]) ** 2).mean().item()
+            want.append((ce, mse))
     terms = stage.update(state, batch, 0)
     assert set(terms) == {"pretrain_ce", "pretrain_mse"}
-    assert terms["pretrain_ce"].item() == pytest.approx(ce, rel=1e-6)
-    assert terms["pretrain_mse"].item() == pytest.approx(mse, rel=1e-6)
+    assert terms["pretrain_ce"].shape == (2,)
+    for r, (ce, mse) in enumerate(want):
+        assert terms["pretrain_ce"][r].item() == pytest.approx(ce, rel=1e-5)
+        assert terms["pretrain_mse"][r].item() == pytest.approx(mse, rel=1e-5)
+    assert want[0] != pytest.approx(want[1])
+
+
+def test_batched_runs_equal_alone_when_they_stop_at_different_rounds(cartpole_demos):
+    """Three runs in one batched model, with a margin tolerance between their round-2 margins
+    (measured from fits alone), so that one stops after one DQN policy while another goes on:
+    each run's policy, rounds, feature distances and log equal its fit alone."""
+    from ckil.data import to_transitions
+
+    data = [to_transitions(cartpole_demos, stride=2, offset="random", seed=s) for s in range(3)]
+    opts = {"rounds": 3, "pretrain_steps": 60, "sf_steps": 30, "dqn_steps": 30}
+    seeds = [3, 4, 5]
+    probe = np.concatenate([d.states for d in data])
+    free = [make_learner("dsfn", **opts, seed=s).fit(d) for d, s in zip(data, seeds)]
+    margins = sorted(f.log.info["rounds"][1]["margin"] for f in free)
+    assert margins[0] < margins[-1]
+    tol = (
+        (margins[0] + margins[1]) / 2 if margins[0] < margins[1] else (margins[1] + margins[2]) / 2
+    )
+    opts["margin_tol"] = tol
+    alone = [make_learner("dsfn", **opts, seed=s).fit(d) for d, s in zip(data, seeds)]
+    n_pol = [a.log.info["n_policies"] for a in alone]
+    assert 1 in n_pol and max(n_pol) > 1  # the runs do stop at different rounds
+    together = make_learner("dsfn", **opts).fit_many(data, seeds)
+    for res, one in zip(together, alone):
+        assert res.log.info["batched_runs"] == 3
+        for key in ("chosen_policy", "n_policies"):
+            assert res.log.info[key] == one.log.info[key]
+        assert [r["round"] for r in res.log.info["rounds"]] == [
+            r["round"] for r in one.log.info["rounds"]
+        ]
+        np.testing.assert_allclose(
+            [r["margin"] for r in res.log.info["rounds"]],
+            [r["margin"] for r in one.log.info["rounds"]],
+            rtol=1e-4,
+        )
+        np.testing.assert_allclose(
+            res.log.info["feature_distance"], one.log.info["feature_distance"], rtol=1e-4
+        )
+        # the log holds exactly the stages the run trained alone
+        assert [sorted(r) for r in res.log.records] == [sorted(r) for r in one.log.records]
+        np.testing.assert_allclose(
+            res.policy.scores(probe), one.policy.scores(probe), rtol=1e-4, atol=1e-5
+        )
 
 
 def test_max_margin_is_zero_when_mu_e_is_a_policy_s():

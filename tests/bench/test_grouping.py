@@ -20,10 +20,7 @@ SWEEP = {
     "algorithms": [
         {"algo": "bc", "overrides": {"steps": 30, "log_every": 10}},
         {"algo": "rcal", "overrides": {"steps": 30, "log_every": 10}},
-        {
-            "algo": "dsfn",
-            "overrides": {"rounds": 1, "pretrain_steps": 10, "sf_steps": 10, "dqn_steps": 10},
-        },
+        {"algo": "bc_tabular", "overrides": {"bins": 4}},
     ],
     "pool": {"expert": "heuristic", "size": 4},
     "experiments": [{"name": "figure1", "envs": ["CartPole-v1"]}],
@@ -43,11 +40,11 @@ EXECUTION = {
 def test_groups_are_the_repeats_of_a_cell():
     runs = expand_runs(parse_config(SWEEP), [])
     groups = group_runs(runs)
-    # bc and rcal batch: one task per (algorithm, tau) cell with its 3 repeats; DSFN does
-    # not batch, so each of its 6 runs is a task of its own (its row lands when it ends)
+    # bc and rcal batch: one task per (algorithm, tau) cell with its 3 repeats; the tabular
+    # BC does not batch, so each of its 6 runs is a task of its own (its row lands when it ends)
     assert len(runs) == 18 and len(groups) == 4 + 6
     for g in groups:
-        if g[0].algo == "dsfn":
+        if g[0].algo == "bc_tabular":
             assert len(g) == 1
             continue
         assert [s.repeat for s in g] == [0, 1, 2]
@@ -75,7 +72,7 @@ def test_same_numbers_with_grouping_on_or_off(bench_env):
         assert {k: v for k, v in ra.items() if k not in EXECUTION} == {
             k: v for k, v in rb.items() if k not in EXECUTION
         }
-        assert ra.get("batched_runs") == (None if ra["algorithm"] == "dsfn" else 3)
+        assert ra.get("batched_runs") == (None if ra["algorithm"] == "bc_tabular" else 3)
         for k, v in ra["final_log"].items():
             assert np.isclose(v, rb["final_log"][k], rtol=1e-4, atol=1e-6), (rid, k)
         pa = load_policy(Path(ra["policy_path"]))

@@ -52,8 +52,12 @@ Choices and deviations
   (about 32,000 updates; docs/results/training_speed.md has measured times).
 * Stages (the engine's named phases): ``features``, then ``successor_features_0``, and per
   round j ``dqn_j`` and ``successor_features_j``; the max-margin solution runs between them.
-  Runs are not batched (``fit_many`` fits them one after another): each run's loop stops
-  after its own number of rounds, and the max-margin QP between stages is per run.
+  Batched runs (``fit_many``): the R runs' networks are stacked (one batched matmul per
+  layer), each run draws its own minibatches, and the max-margin QP between stages is
+  solved per run. Each run's loop stops after its own number of rounds: a run that has
+  stopped keeps training its slice while others go on, but adds no policy or feature
+  expectation, and its log is cut back to the stages it trained for itself, so every run
+  equals its fit alone up to float rounding (a single run is bitwise the unbatched code).
 * All learning rates 3e-4 (the paper's Appendix G; the design card lists 1e-3 for the
   successor features).
 * Observations are standardised with the data's mean and std (``normalize_obs``).
@@ -61,7 +65,6 @@ Choices and deviations
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -72,10 +75,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ckil.algorithms.base import Learner, RunConfig, obs_stats, option
-from ckil.algorithms.engine import Batch, RunData, Runs, Stage, adam
+from ckil.algorithms.engine import Batch, RunData, Runs, StackedMLP, Stage, adam
 from ckil.data.transitions import Transitions
 from ckil.errors import DivergenceError
-from ckil.policies import MLPPolicy, build_mlp
+from ckil.policies import MLPPolicy
 
 __all__ = [
     "DSFN",
@@ -197,7 +200,7 @@ def max_margin_weights(mu_e: np.ndarray, mus: np.ndarray) -> tuple[np.ndarray, f
 
 # ----------------------------------------------------------------------------- learner
 class _FeatureNet(nn.Module):
-    """tanh trunk -> φ(s); policy and next-state heads on φ(s)."""
+    """tanh trunk -> φ(s); policy and next-state heads on φ(s) (built per run, then stacked)."""
 
     def __init__(self, d: int, k: int) -> None:
         super().__init__()
@@ -207,41 +210,78 @@ class _FeatureNet(nn.Module):
 
 
 @dataclass
+class _Features:
+    """The R runs' feature networks, stacked: φ(s) = tanh(trunk(s)) and the two heads."""
+
+    trunk: StackedMLP
+    policy_head: StackedMLP
+    next_head: StackedMLP
+
+    def phi(self, x: Tensor) -> Tensor:
+        return torch.tanh(self.trunk(x))
+
+    def parameters(self) -> list[Tensor]:
+        return [
+            *self.trunk.parameters(),
+            *self.policy_head.parameters(),
+            *self.next_head.parameters(),
+        ]
+
+
+@dataclass
 class _TD:
     """The network a TD stage trains, its target copy and optimiser, and the stage's inputs."""
 
-    net: nn.Module
-    target: nn.Module
+    net: StackedMLP
+    target: StackedMLP
     opt: torch.optim.Optimizer
-    pi_next: Tensor | None = None  # successor features: π_j(·|s') over the data
-    reward: Tensor | None = None  # DQN: (1 − γ) wᵀφ(s, a)
+    pi_next: Tensor | None = None  # successor features: π_j(·|s') over the data, (R, N, K)
+    reward: Tensor | None = None  # DQN: (1 − γ) wᵀφ(s, a), (R, N)
 
 
 @dataclass
 class DSFNState:
+    """Per-run tensors are stacked on a run axis and padded to the largest run (``(R, N,
+    ...)``); minibatches index them with each run's own draws (``batch["i"]``)."""
+
     cfg: DSFNConfig
     runs: Runs
     data: RunData
-    mean: np.ndarray
-    std: np.ndarray
+    means: list[np.ndarray]
+    stds: list[np.ndarray]
     s: Tensor
     s2: Tensor
     a: Tensor
     done: Tensor
-    feat: _FeatureNet
+    feat: _Features
     feat_opt: torch.optim.Optimizer
     n_actions: int
+    trans: list[Transitions]
     phi_sa: Tensor = field(default_factory=lambda: torch.zeros(0))
-    trans: Transitions | None = None
     td: _TD | None = None
     td_name: str = "td"
-    nets: list[nn.Module] = field(default_factory=list)
-    chosen: int = 0
+    nets: list[list[nn.Module]] = field(default_factory=list)  # per run: its DQN policies
+    chosen: list[int] = field(default_factory=list)
+
+
+def _rows(x: Tensor, idx: Tensor) -> Tensor:
+    """``x[r, idx[r]]`` for every run: ``(R, N, ...)`` and ``(R, B)`` indices give ``(R, B,
+    ...)`` (one run: a plain index, as an unbatched fit computes it)."""
+    if idx.shape[0] == 1:
+        return x[0][idx[0]][None]
+    return x[torch.arange(idx.shape[0])[:, None], idx]
+
+
+def _padded(rows: Sequence[Tensor]) -> Tensor:
+    """Stack per-run ``(n_r, ...)`` tensors to ``(R, max n_r, ...)``, padding with row 0."""
+    n = max(len(x) for x in rows)
+    return torch.stack([torch.cat([x, x[:1].expand(n - len(x), *x.shape[1:])]) for x in rows])
 
 
 class DSFN(Learner[DSFNConfig, DSFNState]):
     name = "dsfn"
     Config = DSFNConfig
+    batchable = True
     checkpointable = False
     not_checkpointable_reason = (
         "its max-margin loop computes between stages from what the previous stage trained, "
@@ -256,107 +296,156 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
         }
     }
 
+    def group_key(self, data: Transitions, cfg: DSFNConfig) -> Any:
+        n = len(data)
+        return (min(cfg.pretrain_batch, n), min(cfg.sf_batch, n), min(cfg.dqn_batch, n))
+
     def init_state(self, data: Sequence[Transitions], cfg: DSFNConfig, runs: Runs) -> DSFNState:
-        if len(data) != 1:
-            raise ValueError("dsfn trains one run at a time")
-        t = data[0]
-        d, k = t.obs_dim, t.n_actions
-        mean, std = obs_stats(t.states) if cfg.normalize_obs else (np.zeros(d), np.ones(d))
-        mean_t = torch.as_tensor(mean, dtype=torch.float32)
-        std_t = torch.as_tensor(std, dtype=torch.float32)
-        s = (torch.as_tensor(t.states, dtype=torch.float32) - mean_t) / std_t
-        s2 = (torch.as_tensor(t.next_states, dtype=torch.float32) - mean_t) / std_t
-        a = torch.as_tensor(t.actions, dtype=torch.long)
-        done = torch.as_tensor(t.terminated, dtype=torch.float32)
-        (feat,) = runs.build(lambda: _FeatureNet(d, k))
-        rows = RunData.stack([{"i": torch.arange(len(t))}])
+        d, k = data[0].obs_dim, data[0].n_actions
+        means, stds, per_run = [], [], []
+        for t in data:
+            mean, std = obs_stats(t.states) if cfg.normalize_obs else (np.zeros(d), np.ones(d))
+            mean_t = torch.as_tensor(mean, dtype=torch.float32)
+            std_t = torch.as_tensor(std, dtype=torch.float32)
+            means.append(mean)
+            stds.append(std)
+            per_run.append(
+                {
+                    "s": (torch.as_tensor(t.states, dtype=torch.float32) - mean_t) / std_t,
+                    "s2": (torch.as_tensor(t.next_states, dtype=torch.float32) - mean_t) / std_t,
+                    "a": torch.as_tensor(t.actions, dtype=torch.long),
+                    "done": torch.as_tensor(t.terminated, dtype=torch.float32),
+                }
+            )
+        full = RunData.stack(per_run).tensors  # (R, N_max, ...), shorter runs padded
+        nets = runs.build(lambda: _FeatureNet(d, k))
+        feat = _Features(
+            StackedMLP.from_modules([f.trunk for f in nets], "tanh"),
+            StackedMLP.from_modules([f.policy_head for f in nets], "tanh"),
+            StackedMLP.from_modules([f.next_head for f in nets], "tanh"),
+        )
+        rows = RunData.stack([{"i": torch.arange(len(t))} for t in data])
         opt = adam(feat.parameters(), lr=cfg.pretrain_lr)
-        return DSFNState(cfg, runs, rows, mean, std, s, s2, a, done, feat, opt, k, trans=t)
+        return DSFNState(
+            cfg,
+            runs,
+            rows,
+            means,
+            stds,
+            full["s"],
+            full["s2"],
+            full["a"],
+            full["done"],
+            feat,
+            opt,
+            k,
+            list(data),
+            nets=[[] for _ in data],
+        )
 
     def _new_td(self, state: DSFNState, out: int, hidden: tuple[int, ...], lr: float) -> _TD:
-        (net,) = state.runs.build(lambda: build_mlp(state.s.shape[1], out, hidden, "elu"))
-        return _TD(net, copy.deepcopy(net), adam(net.parameters(), lr=lr))
+        net = StackedMLP.build(state.runs, state.s.shape[2], out, hidden, "elu")
+        return _TD(net, net.copy(), adam(net.parameters(), lr=lr))
 
     # ------------------------------------------------------------------ updates
     def update(self, state: DSFNState, batch: Batch | None, step: int) -> dict[str, Tensor]:
-        """One feature pre-training step: 0.7·CE(a) + 1.0·MSE(s')."""
+        """One feature pre-training step: 0.7·CE(a) + 1.0·MSE(s'), per run."""
         assert batch is not None
-        c, idx = state.cfg, batch["i"][0]
-        h = state.feat.trunk(state.s[idx])
-        ce = F.cross_entropy(state.feat.policy_head(h), state.a[idx])
-        mse = F.mse_loss(state.feat.next_head(h), state.s2[idx])
+        c, idx = state.cfg, batch["i"]
+        h = state.feat.phi(_rows(state.s, idx))
+        logits, pred = state.feat.policy_head(h), state.feat.next_head(h)
+        a, s2 = _rows(state.a, idx), _rows(state.s2, idx)
+        ce = torch.stack([F.cross_entropy(logits[r], a[r]) for r in range(len(a))])
+        mse = torch.stack([F.mse_loss(pred[r], s2[r]) for r in range(len(a))])
         loss = c.ce_weight * ce + c.mse_weight * mse
         state.feat_opt.zero_grad()
-        loss.backward()
+        loss.sum().backward()
         state.feat_opt.step()
-        return {"pretrain_ce": ce[None], "pretrain_mse": mse[None]}
+        return {"pretrain_ce": ce.detach(), "pretrain_mse": mse.detach()}
 
     def sf_update(self, state: DSFNState, batch: Batch | None, step: int) -> dict[str, Tensor]:
-        """One successor-feature TD step for the current policy."""
+        """One successor-feature TD step for the current policy, per run."""
         td = state.td
         assert batch is not None and td is not None and td.pi_next is not None
-        c, idx, k, pi_next = state.cfg, batch["i"][0], state.n_actions, td.pi_next
-        p = state.phi_sa.shape[1]
-        mu_sa = td.net(state.s[idx]).view(-1, k, p)[torch.arange(idx.shape[0]), state.a[idx]]
+        c, idx, k = state.cfg, batch["i"], state.n_actions
+        p = state.phi_sa.shape[2]
+        r_, b_ = idx.shape
+        a = _rows(state.a, idx)
+        mu_all = td.net(_rows(state.s, idx)).view(r_, b_, k, p)
+        mu_sa = mu_all.gather(2, a[:, :, None, None].expand(r_, b_, 1, p)).squeeze(2)
         with torch.no_grad():
-            mu_next = td.target(state.s2[idx]).view(-1, k, p)
-        loss = successor_td_loss(
-            mu_sa, state.phi_sa[idx], mu_next, pi_next[idx], state.done[idx], c.gamma
+            mu_next = td.target(_rows(state.s2, idx)).view(r_, b_, k, p)
+        phi, pi, done = (_rows(x, idx) for x in (state.phi_sa, td.pi_next, state.done))
+        loss = torch.stack(
+            [
+                successor_td_loss(mu_sa[r], phi[r], mu_next[r], pi[r], done[r], c.gamma)
+                for r in range(r_)
+            ]
         )
         return self._td_step(state, td, loss, step)
 
     def dqn_update(self, state: DSFNState, batch: Batch | None, step: int) -> dict[str, Tensor]:
-        """One batch-DQN step on the implied reward."""
+        """One batch-DQN step on the implied reward, per run."""
         td = state.td
         assert batch is not None and td is not None and td.reward is not None
-        c, idx, reward = state.cfg, batch["i"][0], td.reward
-        q_sa = td.net(state.s[idx]).gather(1, state.a[idx, None]).squeeze(1)
+        c, idx = state.cfg, batch["i"]
+        a = _rows(state.a, idx)
+        q_sa = td.net(_rows(state.s, idx)).gather(2, a[:, :, None]).squeeze(2)
         with torch.no_grad():
-            q_next = td.target(state.s2[idx])
-        loss = dqn_td_loss(q_sa, reward[idx], q_next, state.done[idx], c.gamma)
+            q_next = td.target(_rows(state.s2, idx))
+        reward, done = _rows(td.reward, idx), _rows(state.done, idx)
+        loss = torch.stack(
+            [dqn_td_loss(q_sa[r], reward[r], q_next[r], done[r], c.gamma) for r in range(len(a))]
+        )
         return self._td_step(state, td, loss, step)
 
     @staticmethod
     def _td_step(state: DSFNState, td: _TD, loss: Tensor, step: int) -> dict[str, Tensor]:
         """The optimiser step of a TD stage and its target sync every ``target_update``."""
         td.opt.zero_grad()
-        loss.backward()
+        loss.sum().backward()
         td.opt.step()
         if (step + 1) % state.cfg.target_update == 0:
-            td.target.load_state_dict(td.net.state_dict())
-        return {state.td_name: loss[None]}
+            td.target.load(td.net)
+        return {state.td_name: loss.detach()}
 
     # ------------------------------------------------------------------- stages
     def stages(self, state: DSFNState, cfg: DSFNConfig) -> Iterator[Stage[DSFNState]]:
-        log = state.runs.logs[0]
+        """The loop of the module docstring for R runs at once. Every run takes part in every
+        stage; a run whose max-margin loop has stopped (``margin <= margin_tol``) keeps
+        training its slice until all have stopped, but adds no policy and no feature
+        expectation from then on, and its log is cut back to its own stages at the end."""
+        runs, n_runs = state.runs, len(state.runs)
         # 1. Features by BC pre-training.
         yield Stage("features", cfg.pretrain_steps, self.update, state.data, cfg.pretrain_batch)
         k, s, s2, a = state.n_actions, state.s, state.s2, state.a
         with torch.no_grad():
-            phi_s = state.feat.trunk(s)
-            state.phi_sa = torch.cat([phi_s, F.one_hot(a, k).float()], dim=1)
-            bc_probs_next = torch.softmax(state.feat.policy_head(state.feat.trunk(s2)), dim=1)
-            bc_probs_first = torch.softmax(state.feat.policy_head(phi_s), dim=1)
-        p = state.phi_sa.shape[1]
-        t = state.trans
-        assert t is not None
+            phi_s = state.feat.phi(s)
+            state.phi_sa = torch.cat([phi_s, F.one_hot(a, k).float()], dim=2)
+            bc_probs_next = torch.softmax(state.feat.policy_head(state.feat.phi(s2)), dim=2)
+            bc_probs_first = torch.softmax(state.feat.policy_head(phi_s), dim=2)
+        p = state.phi_sa.shape[2]
         # 2. Expert feature expectation, and the initial states (first kept step per episode).
-        mu_e = expert_feature_expectation(
-            state.phi_sa.numpy().astype(np.float64), t.episode, t.timestep, cfg.gamma
-        )
-        first = np.array(
-            [
-                np.flatnonzero(t.episode == e)[np.argmin(t.timestep[t.episode == e])]
-                for e in np.unique(t.episode)
-            ]
-        )
-        s0 = s[torch.as_tensor(first)]
+        mu_e, firsts = [], []
+        for r, t in enumerate(state.trans):
+            phi_r = state.phi_sa[r, : len(t)].numpy().astype(np.float64)
+            mu_e.append(expert_feature_expectation(phi_r, t.episode, t.timestep, cfg.gamma))
+            firsts.append(
+                torch.as_tensor(
+                    [
+                        np.flatnonzero(t.episode == e)[np.argmin(t.timestep[t.episode == e])]
+                        for e in np.unique(t.episode)
+                    ]
+                )
+            )
+        s0 = _padded([s[r][f] for r, f in enumerate(firsts)])  # (R, E_max, d)
+        mus: list[list[np.ndarray]] = [[] for _ in range(n_runs)]
+        active = [True] * n_runs  # runs whose max-margin loop goes on
 
-        mus: list[np.ndarray] = []
-
-        # 3. Successor features of a policy, given its action probabilities at s' and s0.
+        # 3. Successor features of each run's policy, given its action probabilities at s'
+        #    (R, N, K) and at its initial states (per run, (E_r, K)).
         def successor_features(
-            pi_next: Tensor, pi_first: Tensor, j: int
+            pi_next: Tensor, pi_first: list[Tensor], j: int
         ) -> Iterator[Stage[DSFNState]]:
             state.td = self._new_td(state, k * p, cfg.sf_hidden, cfg.sf_lr)
             state.td.pi_next = pi_next
@@ -365,62 +454,98 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
                 f"successor_features_{j}", cfg.sf_steps, self.sf_update, state.data, cfg.sf_batch
             )
             with torch.no_grad():
-                mu0 = (pi_first[:, :, None] * state.td.net(s0).view(-1, k, p)).sum(dim=1).mean(0)
-            out = mu0.numpy().astype(np.float64)
-            if not np.all(np.isfinite(out)):
-                raise DivergenceError(f"dsfn: successor features of policy {j} became non-finite")
-            mus.append(out)
+                mu_s0 = state.td.net(s0).view(n_runs, -1, k, p)
+            for r in range(n_runs):
+                if not active[r]:
+                    continue
+                e = len(firsts[r])
+                mu0 = (pi_first[r][:, :, None] * mu_s0[r, :e]).sum(dim=1).mean(0)
+                out = mu0.numpy().astype(np.float64)
+                if not np.all(np.isfinite(out)):
+                    where = f" (run {r}, seed {runs.seeds[r]})" if n_runs > 1 else ""
+                    raise DivergenceError(
+                        f"dsfn: successor features of policy {j} became non-finite{where}"
+                    )
+                mus[r].append(out)
 
-        def greedy(net: nn.Module, x: Tensor) -> Tensor:
+        def greedy(x: Tensor) -> Tensor:
+            assert state.td is not None
             with torch.no_grad():
-                return F.one_hot(net(x).argmax(dim=1), k).float()
+                return F.one_hot(state.td.net(x).argmax(dim=2), k).float()
 
-        n = s.shape[0]
+        n = s.shape[1]
         if cfg.initial_policy == "uniform":
-            pi0_next, pi0_first = torch.full((n, k), 1.0 / k), torch.full((len(first), k), 1.0 / k)
+            pi0_next = torch.full((n_runs, n, k), 1.0 / k)
+            pi0_first = [torch.full((len(f), k), 1.0 / k) for f in firsts]
         else:
-            pi0_next, pi0_first = bc_probs_next, bc_probs_first[torch.as_tensor(first)]
+            pi0_next = bc_probs_next
+            pi0_first = [bc_probs_first[r][f] for r, f in enumerate(firsts)]
         yield from successor_features(pi0_next, pi0_first, 0)
-        rounds: list[dict[str, Any]] = []
+        rounds: list[list[dict[str, Any]]] = [[] for _ in range(n_runs)]
+        stopped_at: list[int | None] = [None] * n_runs
         for j in range(1, cfg.rounds + 1):
-            # 4. Max-margin weights against every policy so far.
-            w, margin, lam = max_margin_weights(mu_e, np.stack(mus))
-            rounds.append({"round": j, "margin": margin, "mixture_weights": lam.tolist()})
-            if margin <= cfg.margin_tol and state.nets:
-                break  # converged: no direction separates μ_E from the policies so far
-            # 5. Batch DQN on the implied reward (1 − γ) wᵀφ(s, a).
+            # 4. Max-margin weights of every run against its policies so far.
+            weights = []
+            for r in range(n_runs):
+                w = np.zeros(p)
+                if active[r]:
+                    w, margin, lam = max_margin_weights(mu_e[r], np.stack(mus[r]))
+                    rounds[r].append(
+                        {"round": j, "margin": margin, "mixture_weights": lam.tolist()}
+                    )
+                    if margin <= cfg.margin_tol and state.nets[r]:
+                        active[r], stopped_at[r] = False, j  # converged: nothing separates μ_E
+                weights.append(torch.as_tensor(w, dtype=torch.float32))
+            if not any(active):
+                break
+            # 5. Batch DQN on each run's implied reward (1 − γ) wᵀφ(s, a).
             state.td = self._new_td(state, k, cfg.dqn_hidden, cfg.dqn_lr)
-            state.td.reward = (1.0 - cfg.gamma) * (
-                state.phi_sa @ torch.as_tensor(w, dtype=torch.float32)
+            state.td.reward = (1.0 - cfg.gamma) * torch.stack(
+                [state.phi_sa[r] @ w for r, w in enumerate(weights)]
             )
             state.td_name = f"dqn{j}_td"
             yield Stage(f"dqn_{j}", cfg.dqn_steps, self.dqn_update, state.data, cfg.dqn_batch)
-            net = state.td.net
-            state.nets.append(net)
-            yield from successor_features(greedy(net, s2), greedy(net, s0), j)
+            for r in range(n_runs):
+                if active[r]:
+                    state.nets[r].append(state.td.net.module(r))
+            g0 = greedy(s0)
+            yield from successor_features(
+                greedy(s2), [g0[r, : len(f)] for r, f in enumerate(firsts)], j
+            )
 
-        dists = [float(np.linalg.norm(mu_e - m)) for m in mus]
-        chosen = len(state.nets) if cfg.output == "last" else 1 + int(np.argmin(dists[1:]))
-        log.info.update(
-            {
-                "rounds": rounds,
-                "feature_distance": dists,
-                "chosen_policy": chosen,
-                "n_policies": len(state.nets),
-            }
-        )
-        state.chosen = chosen
+        state.chosen = []
+        for r, log in enumerate(runs.logs):
+            dists = [float(np.linalg.norm(mu_e[r] - m)) for m in mus[r]]
+            n_pol = len(state.nets[r])
+            chosen = n_pol if cfg.output == "last" else 1 + int(np.argmin(dists[1:]))
+            log.info.update(
+                {
+                    "rounds": rounds[r],
+                    "feature_distance": dists,
+                    "chosen_policy": chosen,
+                    "n_policies": n_pol,
+                }
+            )
+            stop = stopped_at[r]
+            if stop is not None:  # drop the terms of the stages trained after it stopped
+                later = {
+                    f"{kind}{i}_td" for i in range(stop, cfg.rounds + 1) for kind in ("dqn", "sf")
+                }
+                log.records = [rec for rec in log.records if not later & rec.keys()]
+            state.chosen.append(chosen)
 
     def policies(self, state: DSFNState, cfg: DSFNConfig) -> list[MLPPolicy]:
-        d, k = state.s.shape[1], state.n_actions
-        policy = MLPPolicy(
-            d,
-            k,
-            cfg.dqn_hidden,
-            "elu",
-            state.mean,
-            state.std,
-            temperature=cfg.temperature,
-            net=state.nets[state.chosen - 1],
-        )
-        return [policy]
+        d, k = state.s.shape[2], state.n_actions
+        return [
+            MLPPolicy(
+                d,
+                k,
+                cfg.dqn_hidden,
+                "elu",
+                state.means[r],
+                state.stds[r],
+                temperature=cfg.temperature,
+                net=state.nets[r][state.chosen[r] - 1],
+            )
+            for r in range(len(state.nets))
+        ]

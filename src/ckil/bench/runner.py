@@ -308,7 +308,7 @@ def group_runs(specs: list[RunSpec], group: bool = True) -> list[list[RunSpec]]:
     """The repeats of each cell together (runs whose specs differ only in the repeat and the
     seeds it implies), in the order of their first run; ``group=False``: one run each.
 
-    A learner that cannot batch (``batchable = False``, e.g. DSFN) gets one task per run:
+    A learner that cannot batch (``batchable = False``, e.g. the tabular ones) gets one task per run:
     grouped, its repeats would only run one after the other inside one task, their rows
     landing together at its end, so an interrupt would lose every finished repeat."""
     if not group:
