@@ -484,6 +484,53 @@ def test_auto_backend_rule():
     assert fitted(2, 3, backend="neighbors").choose_backend() == "neighbors"
 
 
+def _clustered(sizes):
+    """States in groups 100 apart (points 0.001 apart within a group), in this order; with
+    h1 = 1e-6 and h2 = 1 each state counts exactly its own group's size."""
+    x = np.concatenate([100.0 * g + 0.001 * np.arange(m) for g, m in enumerate(sizes)])
+    x = np.stack([x, np.zeros_like(x)], 1)
+    a = np.arange(len(x)) % 2
+    return ConditionalKDE(1e-6, 1.0).fit(x, a, x, 1 - a, 2)
+
+
+def test_auto_backend_averages_the_neighbour_counts_of_many_states():
+    """Counts that vary around the 5% line: the rule compares their mean, not one state's.
+    n = 4000, 5% = 200. In A the first 3080 states sit in 14 groups of 220 (above the line
+    each) and 920 are alone: mean 169.6, so ``neighbors``. In B the first 1200 states form
+    one group and 2800 are alone: mean 360.7, so ``dense``. Both means are over 4 standard
+    errors from the line for a sample of 200 states, so any such sample decides right. The
+    clustered states of B lie inside those of A: an estimate from one state fails A if that
+    state is among the first 3080 and B otherwise, whichever state it draws."""
+    assert _clustered([220] * 14 + [1] * 920).choose_backend() == "neighbors"
+    assert _clustered([1200] + [1] * 2800).choose_backend() == "dense"
+
+
+def test_auto_backend_samples_200_distinct_states_the_same_on_every_call(monkeypatch):
+    """The rule's cost is bounded and its choice reproducible: it counts the neighbours of
+    200 distinct next states of the data (not all n, which costs O(n^2) exactly where the
+    data are dense), and the same 200 on every call and for every fit of the same data."""
+    import scipy.spatial
+
+    queried = []
+
+    class RecordingTree(scipy.spatial.cKDTree):
+        def query_ball_point(self, x, *args, **kwargs):
+            queried.append(np.array(x, copy=True))
+            return super().query_ball_point(x, *args, **kwargs)
+
+    monkeypatch.setattr(scipy.spatial, "cKDTree", RecordingTree)
+    sizes = [220] * 14 + [1] * 920
+    kde = _clustered(sizes)
+    assert kde.choose_backend() == kde.choose_backend() == _clustered(sizes).choose_backend()
+    assert len(queried) == 3
+    first = queried[0]
+    assert first.shape == (200, 2)
+    assert len(np.unique(first, axis=0)) == 200
+    assert np.isin(first[:, 0], kde.next_states_[:, 0]).all()
+    for later in queried[1:]:
+        np.testing.assert_array_equal(later, first)
+
+
 def test_no_dense_warning_at_exactly_the_threshold(monkeypatch, caplog):
     """The O(n^2) warning is for more than DENSE_WARN_N tuples, not for exactly that many;
     an unknown balance layout is refused, naming the choices."""

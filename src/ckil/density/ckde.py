@@ -33,8 +33,9 @@ Backends
     most ~2 tol relative to its largest value, and B_j by ~4 tol pointwise; A_j for a point
     whose A_j is itself negligible can change more in relative terms.
 ``auto``
-    ``neighbors`` when there are more than 2,000 tuples and a sample of points has on
-    average fewer than 5% of the data inside the widest truncation radius; else ``dense``.
+    ``neighbors`` when there are more than 2,000 tuples and 200 distinct next states of the
+    data (a fixed-seed draw: the same choice on every call) have on average fewer than 5% of
+    the data inside the widest truncation radius; else ``dense``.
 """
 
 from __future__ import annotations
