@@ -24,8 +24,9 @@ def _act(a, b, kind, h, normalize, c, lam=0.1):
     return (1 - lam) if a == b else lam / (c - 1)
 
 
-def brute_force(s, a, s2, a2, h1, h2, h3, kind, normalize, balance, c):
-    """A, B, C by explicit loops over balance points j, conditioning points i and data k."""
+def brute_force(s, a, s2, a2, h1, h2, h3, kind, normalize, balance, c, lam=0.1):
+    """A, B, C by explicit loops over balance points j, conditioning points i and data k
+    (``lam``: the Aitchison-Aitken lambda)."""
     n = len(a)
     if balance == "observed":
         pts = [(j, a2[j]) for j in range(n)]
@@ -33,7 +34,7 @@ def brute_force(s, a, s2, a2, h1, h2, h3, kind, normalize, balance, c):
         pts = [(j, b) for j in range(n) for b in range(c)]
 
     def k2(i, k):
-        return _gauss(s[i] - s[k], h2, normalize) * _act(a[i], a[k], kind, h2, normalize, c)
+        return _gauss(s[i] - s[k], h2, normalize) * _act(a[i], a[k], kind, h2, normalize, c, lam)
 
     A, B, C = [], [], []
     for j, aj in pts:
@@ -43,7 +44,7 @@ def brute_force(s, a, s2, a2, h1, h2, h3, kind, normalize, balance, c):
             P = (
                 sum(
                     _gauss(s2[j] - s2[k], h1, normalize)
-                    * _act(aj, a2[k], kind, h1, normalize, c)
+                    * _act(aj, a2[k], kind, h1, normalize, c, lam)
                     * k2(i, k)
                     for k in range(n)
                 )
@@ -72,13 +73,15 @@ def _data(n=14, d=3, c=3, seed=0):
 @pytest.mark.parametrize("backend", ["dense", "neighbors"])
 def test_statistics_match_brute_force(kind, balance, normalize, backend):
     """Three different bandwidths, given to the brute force as literals (not read back from
-    the estimator), so a swap of any two of h1, h2, h3 fails."""
+    the estimator), so a swap of any two of h1, h2, h3 fails; an Aitchison-Aitken lambda of
+    0.3, not the default 0.1, which must reach both action kernels."""
     s, a, s2, a2 = _data()
     kde = ConditionalKDE(
         0.5,
         0.8,
         0.3,
         action_kernel=kind,
+        aa_lambda=0.3,
         normalize=normalize,
         backend=backend,
         tol=1e-300,
@@ -86,7 +89,7 @@ def test_statistics_match_brute_force(kind, balance, normalize, backend):
     )
     kde.fit(s, a, s2, a2, n_actions=3)
     st = kde.balance_statistics(balance)
-    A, B, C = brute_force(s, a, s2, a2, 0.5, 0.8, 0.3, kind, normalize, balance, 3)
+    A, B, C = brute_force(s, a, s2, a2, 0.5, 0.8, 0.3, kind, normalize, balance, 3, lam=0.3)
     for got, want in ((st.A, A), (st.B, B), (st.C, C)):
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-12 * np.abs(want).max())
 
@@ -212,7 +215,7 @@ def test_bad_inputs():
         bad = s.copy()
         bad[0, 0] = np.nan
         ConditionalKDE(0.1).fit(bad, a, s2, a2)
-    with pytest.raises(CkilError, match="not fitted"):
+    with pytest.raises(CkilError, match=r"^ConditionalKDE is not fitted yet; call fit first$"):
         ConditionalKDE(0.1).balance_statistics()
     with pytest.raises(CkilError, match="not finite"):
         ConditionalKDE(1e-300, backend="dense").fit(s, a, s2, a2).balance_statistics()
@@ -531,6 +534,52 @@ def test_auto_backend_samples_200_distinct_states_the_same_on_every_call(monkeyp
         np.testing.assert_array_equal(later, first)
 
 
+def test_auto_backend_warning_states_the_share_the_size_and_the_way_out(monkeypatch, caplog):
+    """The O(n^2) warning's numbers by hand: three groups of 1000 states, each state reaching
+    its own group, i.e. 33% of the 3000 tuples; 3000^2 = 9e+06 kernel pairs."""
+    from ckil.density import ckde
+
+    monkeypatch.setattr(ckde, "DENSE_WARN_N", 2_500)
+    kde = _clustered([1000, 1000, 1000])
+    with caplog.at_level("WARNING", logger="ckil.density"):
+        assert kde.choose_backend() == "dense"
+    (rec,) = caplog.records
+    assert rec.getMessage() == (
+        "ckde: the kernels reach 33% of the 3000 tuples, so the statistics are computed "
+        "densely (9e+06 kernel pairs, O(n^2); at this size this can take hours). "
+        "backend='neighbors' with max_neighbors bounds the cost, with truncation."
+    )
+
+
+def test_neighbour_pairs_hold_int32_indices_and_query_on_the_callers_threads(monkeypatch):
+    """The pair indices are int32 (half the memory of int64: at 10^6 points and 128
+    neighbours each index array is 0.5 GB), with and without a neighbour cap; the capped
+    k-d query runs on torch's thread budget (which ``ckil bench`` sets per worker), 1 or 2."""
+    import scipy.spatial
+
+    workers = []
+
+    class RecordingTree(scipy.spatial.cKDTree):
+        def query(self, x, *args, **kwargs):
+            workers.append(kwargs.get("workers", 1))
+            return super().query(x, *args, **kwargs)
+
+    monkeypatch.setattr(scipy.spatial, "cKDTree", RecordingTree)
+    s, a, s2, a2 = _data(n=100, d=2, c=2)
+    for cap in (None, 5):
+        kde = ConditionalKDE(0.05, max_neighbors=cap).fit(s, a, s2, a2, 2)
+        rows, cols, d2 = kde._pairs(kde.states_, 0.5)
+        assert rows.dtype == cols.dtype == np.int32 and d2.dtype == np.float64
+    threads = torch.get_num_threads()
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            kde._pairs(kde.states_, 0.5)
+    finally:
+        torch.set_num_threads(threads)
+    assert workers == [threads, 1, 2]
+
+
 def test_no_dense_warning_at_exactly_the_threshold(monkeypatch, caplog):
     """The O(n^2) warning is for more than DENSE_WARN_N tuples, not for exactly that many;
     an unknown balance layout is refused, naming the choices."""
@@ -598,4 +647,8 @@ def test_fit_converts_its_inputs_and_checks_their_shapes():
         msg = rf"^bandwidth {name} must be a positive number, got {min(x for x in h if x is not None)}$"
         with pytest.raises(ConfigError, match=msg):
             ConditionalKDE(*h).fit(s, a, s2, a2, 2)
+    for h, shown in ((True, "True"), ("0.5", "'0.5'"), (math.inf, "inf"), (math.nan, "nan")):
+        msg = rf"^bandwidth h1 must be a positive number, got {shown}$"
+        with pytest.raises(ConfigError, match=msg):  # not a number, or not finite
+            ConditionalKDE(h).fit(s, a, s2, a2, 2)
     assert ConditionalKDE(0.5).fit(s, a, s2, a2).n_actions_ == 2  # inferred: largest action + 1
