@@ -53,6 +53,29 @@ def test_successor_and_dqn_td_losses_match_slow_formulas():
     assert got.item() == pytest.approx(slow)
 
 
+def test_td_losses_keep_a_leading_run_axis():
+    """(R, B, ...) inputs give one loss per run, each the run's own (B, ...) loss."""
+    gen = torch.Generator().manual_seed(0)
+
+    def rnd(*shape):
+        return torch.randn(*shape, generator=gen, dtype=torch.float64)
+
+    R, B, K, p = 3, 5, 2, 4
+    sf = (rnd(R, B, p), rnd(R, B, p), rnd(R, B, K, p), torch.rand(R, B, K, generator=gen))
+    done = (torch.rand(R, B, generator=gen) < 0.4).double()
+    got = successor_td_loss(*sf, done, 0.9)
+    assert got.shape == (R,)
+    for i in range(R):
+        one = successor_td_loss(*(x[i] for x in sf), done[i], 0.9)
+        assert got[i].item() == pytest.approx(one.item(), rel=1e-12)
+    dq = (rnd(R, B), rnd(R, B), rnd(R, B, K))
+    got = dqn_td_loss(*dq, done, 0.9)
+    assert got.shape == (R,)
+    for i in range(R):
+        assert got[i].item() == pytest.approx(dqn_td_loss(*(x[i] for x in dq), done[i], 0.9).item())
+    assert len(set(got.tolist())) == R
+
+
 def test_max_margin_matches_brute_force_primal():
     rng = np.random.default_rng(0)
     mu_e = np.array([1.0, 2.0])

@@ -151,18 +151,20 @@ def successor_td_loss(
 ) -> Tensor:
     """mean ‖μ(s,a) − [(1−γ)φ(s,a) + γ(1−d) Σ_a' π(a'|s') μ̄(s',a')]‖² / p.
 
-    ``mu_sa``: (B, p); ``phi_sa``: (B, p); ``mu_next``: (B, K, p) target-network successor
-    features at s'; ``pi_next``: (B, K) action probabilities at s'; ``done``: (B,) 0/1.
+    ``mu_sa``: (..., B, p); ``phi_sa``: (..., B, p); ``mu_next``: (..., B, K, p) target-network
+    successor features at s'; ``pi_next``: (..., B, K) action probabilities at s'; ``done``:
+    (..., B) 0/1. Leading axes (runs) are kept: (R, B, ...) inputs give (R,), (B, ...) a scalar.
     """
-    boot = (pi_next[:, :, None] * mu_next).sum(dim=1)
-    target = (1.0 - gamma) * phi_sa + gamma * (1.0 - done)[:, None] * boot
-    return ((mu_sa - target.detach()) ** 2).mean()
+    boot = (pi_next[..., None] * mu_next).sum(dim=-2)
+    target = (1.0 - gamma) * phi_sa + gamma * (1.0 - done)[..., None] * boot
+    return ((mu_sa - target.detach()) ** 2).mean(dim=(-2, -1))
 
 
 def dqn_td_loss(q_sa: Tensor, reward: Tensor, q_next: Tensor, done: Tensor, gamma: float) -> Tensor:
-    """mean (Q(s,a) − [r + γ(1−d) max_a' Q̄(s',a')])²; ``q_next`` from the target network."""
-    target = reward + gamma * (1.0 - done) * q_next.max(dim=1).values
-    return ((q_sa - target.detach()) ** 2).mean()
+    """mean (Q(s,a) − [r + γ(1−d) max_a' Q̄(s',a')])²; ``q_next`` (..., B, K) from the target
+    network, the others (..., B). Leading axes (runs) are kept: (R, B) inputs give (R,)."""
+    target = reward + gamma * (1.0 - done) * q_next.max(dim=-1).values
+    return ((q_sa - target.detach()) ** 2).mean(dim=-1)
 
 
 def max_margin_weights(mu_e: np.ndarray, mus: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
@@ -355,8 +357,10 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
         h = state.feat.phi(_rows(state.s, idx))
         logits, pred = state.feat.policy_head(h), state.feat.next_head(h)
         a, s2 = _rows(state.a, idx), _rows(state.s2, idx)
+        # per run with torch's mean-reduced cross-entropy: one run is then bitwise the
+        # unbatched fit (a batched reduction="none" mean is not)
         ce = torch.stack([F.cross_entropy(logits[r], a[r]) for r in range(len(a))])
-        mse = torch.stack([F.mse_loss(pred[r], s2[r]) for r in range(len(a))])
+        mse = ((pred - s2) ** 2).mean(dim=(1, 2))
         loss = c.ce_weight * ce + c.mse_weight * mse
         state.feat_opt.zero_grad()
         loss.sum().backward()
@@ -376,12 +380,7 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
         with torch.no_grad():
             mu_next = td.target(_rows(state.s2, idx)).view(r_, b_, k, p)
         phi, pi, done = (_rows(x, idx) for x in (state.phi_sa, td.pi_next, state.done))
-        loss = torch.stack(
-            [
-                successor_td_loss(mu_sa[r], phi[r], mu_next[r], pi[r], done[r], c.gamma)
-                for r in range(r_)
-            ]
-        )
+        loss = successor_td_loss(mu_sa, phi, mu_next, pi, done, c.gamma)
         return self._td_step(state, td, loss, step)
 
     def dqn_update(self, state: DSFNState, batch: Batch | None, step: int) -> dict[str, Tensor]:
@@ -394,9 +393,7 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
         with torch.no_grad():
             q_next = td.target(_rows(state.s2, idx))
         reward, done = _rows(td.reward, idx), _rows(state.done, idx)
-        loss = torch.stack(
-            [dqn_td_loss(q_sa[r], reward[r], q_next[r], done[r], c.gamma) for r in range(len(a))]
-        )
+        loss = dqn_td_loss(q_sa, reward, q_next, done, c.gamma)
         return self._td_step(state, td, loss, step)
 
     @staticmethod
