@@ -21,6 +21,7 @@ from ckil.cli import main
 from ckil.data import Dataset, Episode, load_dataset, save_dataset
 from ckil.errors import CkilError, DataError, FormatError, IntegrityError, OutputError
 from ckil.policies import MLPPolicy, TabularPolicy, load_policy
+from tests.procs import HAS_PROC, alive, children
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 
@@ -487,28 +488,7 @@ def test_one_pool_cache_serves_bench(tmp_path):
 
 
 # -------------------------------------------------------------- orphaned workers
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                out.append(int(d.name))
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+@pytest.mark.skipif(not HAS_PROC, reason="needs Linux /proc")
 def test_evaluation_workers_exit_when_the_parent_is_killed():
     env = {
         **os.environ,
@@ -537,17 +517,17 @@ def test_evaluation_workers_exit_when_the_parent_is_killed():
         while len(workers) < 2:
             assert proc.poll() is None, "evaluate ended before its workers started"
             assert time.time() < deadline, "the workers never started"
-            workers = _children(proc.pid)
+            workers = children(proc.pid)
             time.sleep(0.1)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
         deadline = time.time() + 30
-        while any(_alive(w) for w in workers) and time.time() < deadline:
+        while any(alive(w) for w in workers) and time.time() < deadline:
             time.sleep(0.2)
-        assert not any(_alive(w) for w in workers), "orphaned evaluation workers kept running"
+        assert not any(alive(w) for w in workers), "orphaned evaluation workers kept running"
     finally:
         for w in workers:
-            if _alive(w):
+            if alive(w):
                 os.kill(w, signal.SIGKILL)
         if proc.poll() is None:
             proc.kill()

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+from tests.procs import HAS_PROC, alive, children
 
 from ckil.bench.store import read_rows
 
@@ -16,29 +17,8 @@ HERE = Path(__file__).parent
 SRC = Path(__file__).resolve().parents[2] / "src"
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                out.append(int(d.name))
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+@pytest.mark.skipif(not HAS_PROC, reason="needs Linux /proc")
 def test_sigint_stops_the_sweep_and_its_workers(bench_env):
     env = {
         **os.environ,
@@ -55,7 +35,7 @@ def test_sigint_stops_the_sweep_and_its_workers(bench_env):
         # driver has its worker processes
         deadline = time.time() + 240
         while time.time() < deadline and proc.poll() is None:
-            workers = [c for c in _children(proc.pid) if _alive(c)]
+            workers = [c for c in children(proc.pid) if alive(c)]
             if len(workers) >= 2 and (bench_env / "r.jsonl.checkpoints").is_dir():
                 break
             time.sleep(0.2)
@@ -68,13 +48,13 @@ def test_sigint_stops_the_sweep_and_its_workers(bench_env):
         if proc.poll() is None:
             proc.kill()
         for w in workers:
-            if _alive(w):
+            if alive(w):
                 os.kill(w, signal.SIGKILL)
         proc.stderr.close()
     assert rc == 130 and "ckil: interrupted" in err
     deadline = time.time() + 30
-    while time.time() < deadline and any(_alive(w) for w in workers):
+    while time.time() < deadline and any(alive(w) for w in workers):
         time.sleep(0.2)
-    assert not any(_alive(w) for w in workers), "workers outlived the interrupted sweep"
+    assert not any(alive(w) for w in workers), "workers outlived the interrupted sweep"
     sweep = [r for r in read_rows(results) if r["type"] == "sweep"]
     assert sweep and sweep[-1]["interrupted"] is True
