@@ -210,3 +210,53 @@ def test_progress_bar_counts_episodes_only_when_asked(monkeypatch, capsys, n_wor
     assert capsys.readouterr().err == ""
     rollout("CartPole-v1", pol, 3, 0, deterministic=False, n_workers=n_workers, progress=True)
     assert "rollout:   0%|" in capsys.readouterr().err
+
+
+def test_evaluate_defaults_and_the_settings_it_passes_on(monkeypatch, capsys, tmp_path):
+    """``evaluate``'s defaults: 300 episodes from seed 10,000 in this process, no progress
+    bar; ``n_workers`` and ``progress`` reach the rollout, the bar named after the
+    environment."""
+    import os
+
+    import torch
+
+    import ckil.workers
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        pol = MLPPolicy(4, 2)  # untrained: short CartPole episodes
+    monkeypatch.delenv("CKIL_NO_PROGRESS", raising=False)
+    monkeypatch.setattr(
+        ckil.workers, "exit_with_parent", lambda parent=None: (tmp_path / str(os.getpid())).touch()
+    )  # each rollout worker leaves a file
+    r = evaluate(pol, "cartpole")
+    assert (r.env_id, r.variant, r.seed, r.n_episodes) == ("CartPole-v1", "normal", 10_000, 300)
+    assert capsys.readouterr().err == "" and not any(tmp_path.iterdir())
+    ret, ln, _ = rollout("CartPole-v1", pol, 300, 10_000)
+    np.testing.assert_array_equal(r.returns, ret)
+    np.testing.assert_array_equal(r.lengths, ln)
+    two = evaluate(pol, "cartpole", 4, seed=3, n_workers=2, progress=True)
+    assert "evaluate CartPole-v1:" in capsys.readouterr().err
+    assert len(list(tmp_path.iterdir())) == 2
+    np.testing.assert_array_equal(two.returns, rollout("CartPole-v1", pol, 4, 3)[0])
+
+
+def test_actions_as_floats_give_the_sequential_numbers():
+    """A policy whose actions come as float64 values (as some libraries return them) is
+    evaluated as the same integer actions, as the sequential reference takes them."""
+    expert = get_expert("heuristic", "Acrobot-v1")
+
+    class FloatActions:
+        n_actions = expert.n_actions
+
+        def predict(self, obs, deterministic=True, rng=None):
+            return np.asarray(expert.predict(obs, deterministic, rng), np.float64)
+
+        def action_probabilities(self, obs):
+            return expert.action_probabilities(obs)
+
+    vec = evaluate(FloatActions(), "Acrobot-v1", 3, seed=5, n_envs=2)
+    seq = evaluate_sequential(FloatActions(), "Acrobot-v1", 3, seed=5)
+    ref = evaluate(expert, "Acrobot-v1", 3, seed=5, n_envs=2)
+    np.testing.assert_array_equal(vec.returns, seq.returns)
+    np.testing.assert_array_equal(vec.returns, ref.returns)
