@@ -100,6 +100,42 @@ def test_rollout_errors():
         evaluate(pol, "Acrobot-v1", 2, n_envs=0)
     with pytest.raises(CkilError, match="unknown environment"):
         evaluate(pol, "NoSuchEnv-v0", 1)
+    with pytest.raises(CkilError, match=r"^n_workers must be >= 1, got 0$"):
+        rollout("Acrobot-v1", pol, 2, n_workers=0)
+    with pytest.raises(CkilError, match=r"^seed must be >= 0, got -1$"):
+        rollout("Acrobot-v1", pol, 2, seed=-1)
+    with pytest.raises(CkilError, match=r"^epsilon must be in \[0, 1\], got 1.5$"):
+        rollout("Acrobot-v1", pol, 2, epsilon=1.5)
+
+
+def test_rollout_defaults_are_seed_0_and_the_deterministic_action():
+    """``rollout(env, policy, n)`` runs episodes seeded 0, 1, ... with the policy's
+    deterministic action: the sequential reference's numbers. (An untrained network's
+    probabilities are near 1/2, so sampling would give other episodes.)"""
+    import torch
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(1)
+        pol = MLPPolicy(4, 2)
+    ret, ln, _ = rollout("CartPole-v1", pol, 4)
+    seq = evaluate_sequential(pol, "CartPole-v1", 4, seed=0)
+    np.testing.assert_array_equal(ret, seq.returns)
+    np.testing.assert_array_equal(ln, seq.lengths)
+
+
+def test_epsilon_replaces_the_action_by_a_uniformly_random_one_that_often():
+    """With probability epsilon a step's action is drawn uniformly from all 3 actions, so
+    it differs from the policy's with probability epsilon * 2/3: never at 0, about 1/3 at
+    0.5 and 2/3 at 1 (within 4 standard errors over the episodes' ~400-600 steps)."""
+    expert = get_expert("heuristic", "MountainCar-v0")
+    for eps in (0.0, 0.5, 1.0):
+        _, _, traces = rollout("MountainCar-v0", expert, 3, 0, epsilon=eps, record=True)
+        assert traces is not None
+        obs = np.concatenate([t["observations"][:-1] for t in traces])
+        acts = np.concatenate([t["actions"] for t in traces])
+        changed = float(np.mean(acts != expert.predict(obs)))
+        want = eps * 2 / 3
+        assert abs(changed - want) <= 4 * np.sqrt(want * (1 - want) / len(acts)), (eps, changed)
 
 
 def test_worker_processes_change_speed_not_numbers():
