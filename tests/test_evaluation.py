@@ -271,10 +271,10 @@ def test_evaluate_defaults_and_the_settings_it_passes_on(monkeypatch, capsys, tm
     ret, ln, _ = rollout("CartPole-v1", pol, 300, 10_000)
     np.testing.assert_array_equal(r.returns, ret)
     np.testing.assert_array_equal(r.lengths, ln)
-    two = evaluate(pol, "cartpole", 4, seed=3, n_workers=2, progress=True)
+    two = evaluate(pol, "cartpole", 2, seed=3, n_workers=2, progress=True)  # a worker each
     assert "evaluate CartPole-v1:" in capsys.readouterr().err
     assert len(list(tmp_path.iterdir())) == 2
-    np.testing.assert_array_equal(two.returns, rollout("CartPole-v1", pol, 4, 3)[0])
+    np.testing.assert_array_equal(two.returns, rollout("CartPole-v1", pol, 2, 3)[0])
 
 
 def test_actions_as_floats_give_the_sequential_numbers():
@@ -296,3 +296,15 @@ def test_actions_as_floats_give_the_sequential_numbers():
     ref = evaluate(expert, "Acrobot-v1", 3, seed=5, n_envs=2)
     np.testing.assert_array_equal(vec.returns, seq.returns)
     np.testing.assert_array_equal(vec.returns, ref.returns)
+
+
+def test_worker_processes_sample_and_vary_the_environment_as_asked(mlp_lunar):
+    """Sampled actions and the environment variant reach the worker processes: their
+    episodes are this process's, and differ from the deterministic and the normal ones."""
+    kw = {"deterministic": False, "variant": "start_shift", "n_envs": 2}
+    one = rollout("LunarLander-v3", mlp_lunar, 4, 0, **kw)
+    two = rollout("LunarLander-v3", mlp_lunar, 4, 0, n_workers=2, **kw)
+    np.testing.assert_array_equal(one[0], two[0])
+    np.testing.assert_array_equal(one[1], two[1])
+    for other in ({**kw, "deterministic": True}, {**kw, "variant": "normal"}):
+        assert not np.array_equal(rollout("LunarLander-v3", mlp_lunar, 4, 0, **other)[0], one[0])
