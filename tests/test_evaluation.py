@@ -28,6 +28,7 @@ def test_evaluate_equals_sequential_for_a_deterministic_policy(env_id):
     seq = evaluate_sequential(pol, env_id, n, seed=123)
     np.testing.assert_array_equal(vec.returns, seq.returns)
     np.testing.assert_array_equal(vec.lengths, seq.lengths)
+    assert vec.lengths.dtype == seq.lengths.dtype == np.int64  # step counts
 
 
 def test_evaluate_equals_sequential_for_an_mlp(mlp_lunar):
@@ -110,14 +111,15 @@ def test_rollout_errors():
 
 def test_rollout_defaults_are_seed_0_and_the_deterministic_action():
     """``rollout(env, policy, n)`` runs episodes seeded 0, 1, ... with the policy's
-    deterministic action: the sequential reference's numbers. (An untrained network's
+    deterministic action, without recording them: the sequential reference's numbers. (An untrained network's
     probabilities are near 1/2, so sampling would give other episodes.)"""
     import torch
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(1)
         pol = MLPPolicy(4, 2)
-    ret, ln, _ = rollout("CartPole-v1", pol, 4)
+    ret, ln, traces = rollout("CartPole-v1", pol, 4)
+    assert traces is None  # recorded only when asked
     seq = evaluate_sequential(pol, "CartPole-v1", 4, seed=0)
     np.testing.assert_array_equal(ret, seq.returns)
     np.testing.assert_array_equal(ln, seq.lengths)
