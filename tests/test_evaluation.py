@@ -310,3 +310,23 @@ def test_worker_processes_sample_and_vary_the_environment_as_asked(mlp_lunar):
     np.testing.assert_array_equal(one[1], two[1])
     for other in ({**kw, "deterministic": True}, {**kw, "variant": "normal"}):
         assert not np.array_equal(rollout("LunarLander-v3", mlp_lunar, 4, 0, **other)[0], one[0])
+
+
+def test_recorded_flags_when_the_time_limit_meets_the_end(monkeypatch):
+    """A recorded episode is ``terminated`` or ``truncated``, never both: one that reaches a
+    terminal state on the time limit's last step is terminated (so its last state's value is
+    masked), one cut a step earlier is truncated."""
+    import gymnasium as gym
+
+    import ckil.evaluation as ev
+
+    pol = get_expert("heuristic", "Acrobot-v1")
+    length = int(rollout("Acrobot-v1", pol, 1, 0)[1][0])  # ends in the goal, before 500 steps
+    real = ev.make_env
+    for limit, terminated in ((length, True), (length - 1, False)):
+        monkeypatch.setattr(
+            ev, "make_env", lambda e, v="normal", n=limit: gym.wrappers.TimeLimit(real(e, v), n)
+        )
+        _, ln, traces = rollout("Acrobot-v1", pol, 1, 0, record=True)
+        assert traces is not None and ln[0] == limit
+        assert (traces[0]["terminated"], traces[0]["truncated"]) == (terminated, not terminated)
