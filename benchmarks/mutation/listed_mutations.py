@@ -84,8 +84,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "dsfn_no_terminal_mask": (
         "algorithms/dsfn.py",
-        "done = torch.as_tensor(t.terminated, dtype=torch.float32)",
-        "done = torch.zeros(len(t.terminated))",
+        '"done": torch.as_tensor(t.terminated, dtype=torch.float32),',
+        '"done": torch.zeros(len(t.terminated)),',
         [
             CONF + "::test_the_state_after_a_terminal_step_is_never_used[dsfn]",
             CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[dsfn-0]",
@@ -93,8 +93,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "dsfn_reward_sign": (
         "algorithms/dsfn.py",
-        "state.td.reward = (1.0 - cfg.gamma) * (",
-        "state.td.reward = -(1.0 - cfg.gamma) * (",
+        "state.td.reward = (1.0 - cfg.gamma) * torch.stack(",
+        "state.td.reward = -(1.0 - cfg.gamma) * torch.stack(",
         [CONF + "::test_learns_a_nonlinear_expert_with_terminal_states[dsfn-0]"],
     ),
     "valuedice_no_absorbing_rows": (
