@@ -75,7 +75,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ckil.algorithms.base import Learner, RunConfig, obs_stats, option
-from ckil.algorithms.engine import Batch, RunData, Runs, StackedMLP, Stage, adam
+from ckil.algorithms.engine import Batch, RunData, Runs, StackedMLP, Stage, adam, take_rows
 from ckil.data.transitions import Transitions
 from ckil.errors import DivergenceError
 from ckil.policies import MLPPolicy
@@ -266,20 +266,6 @@ class DSFNState:
     chosen: list[int] = field(default_factory=list)
 
 
-def _rows(x: Tensor, idx: Tensor) -> Tensor:
-    """``x[r, idx[r]]`` for every run: ``(R, N, ...)`` and ``(R, B)`` indices give ``(R, B,
-    ...)`` (one run: a plain index, as an unbatched fit computes it)."""
-    if idx.shape[0] == 1:
-        return x[0][idx[0]][None]
-    return x[torch.arange(idx.shape[0])[:, None], idx]
-
-
-def _padded(rows: Sequence[Tensor]) -> Tensor:
-    """Stack per-run ``(n_r, ...)`` tensors to ``(R, max n_r, ...)``, padding with row 0."""
-    n = max(len(x) for x in rows)
-    return torch.stack([torch.cat([x, x[:1].expand(n - len(x), *x.shape[1:])]) for x in rows])
-
-
 class DSFN(Learner[DSFNConfig, DSFNState]):
     name = "dsfn"
     Config = DSFNConfig
@@ -354,9 +340,9 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
         """One feature pre-training step: 0.7·CE(a) + 1.0·MSE(s'), per run."""
         assert batch is not None
         c, idx = state.cfg, batch["i"]
-        h = state.feat.phi(_rows(state.s, idx))
+        h = state.feat.phi(take_rows(state.s, idx))
         logits, pred = state.feat.policy_head(h), state.feat.next_head(h)
-        a, s2 = _rows(state.a, idx), _rows(state.s2, idx)
+        a, s2 = take_rows(state.a, idx), take_rows(state.s2, idx)
         # per run with torch's mean-reduced cross-entropy: one run is then bitwise the
         # unbatched fit (a batched reduction="none" mean is not)
         ce = torch.stack([F.cross_entropy(logits[r], a[r]) for r in range(len(a))])
@@ -374,12 +360,12 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
         c, idx, k = state.cfg, batch["i"], state.n_actions
         p = state.phi_sa.shape[2]
         r_, b_ = idx.shape
-        a = _rows(state.a, idx)
-        mu_all = td.net(_rows(state.s, idx)).view(r_, b_, k, p)
+        a = take_rows(state.a, idx)
+        mu_all = td.net(take_rows(state.s, idx)).view(r_, b_, k, p)
         mu_sa = mu_all.gather(2, a[:, :, None, None].expand(r_, b_, 1, p)).squeeze(2)
         with torch.no_grad():
-            mu_next = td.target(_rows(state.s2, idx)).view(r_, b_, k, p)
-        phi, pi, done = (_rows(x, idx) for x in (state.phi_sa, td.pi_next, state.done))
+            mu_next = td.target(take_rows(state.s2, idx)).view(r_, b_, k, p)
+        phi, pi, done = (take_rows(x, idx) for x in (state.phi_sa, td.pi_next, state.done))
         loss = successor_td_loss(mu_sa, phi, mu_next, pi, done, c.gamma)
         return self._td_step(state, td, loss, step)
 
@@ -388,11 +374,11 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
         td = state.td
         assert batch is not None and td is not None and td.reward is not None
         c, idx = state.cfg, batch["i"]
-        a = _rows(state.a, idx)
-        q_sa = td.net(_rows(state.s, idx)).gather(2, a[:, :, None]).squeeze(2)
+        a = take_rows(state.a, idx)
+        q_sa = td.net(take_rows(state.s, idx)).gather(2, a[:, :, None]).squeeze(2)
         with torch.no_grad():
-            q_next = td.target(_rows(state.s2, idx))
-        reward, done = _rows(td.reward, idx), _rows(state.done, idx)
+            q_next = td.target(take_rows(state.s2, idx))
+        reward, done = take_rows(td.reward, idx), take_rows(state.done, idx)
         loss = dqn_td_loss(q_sa, reward, q_next, done, c.gamma)
         return self._td_step(state, td, loss, step)
 
@@ -435,9 +421,9 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
                     ]
                 )
             )
-        s0 = _padded([s[r][f] for r, f in enumerate(firsts)])  # (R, E_max, d)
+        s0 = RunData.stack([{"s0": s[r][f]} for r, f in enumerate(firsts)]).tensors["s0"]
         mus: list[list[np.ndarray]] = [[] for _ in range(n_runs)]
-        active = [True] * n_runs  # runs whose max-margin loop goes on
+        stopped_at: list[int | None] = [None] * n_runs  # the round a run's loop stopped at
 
         # 3. Successor features of each run's policy, given its action probabilities at s'
         #    (R, N, K) and at its initial states (per run, (E_r, K)).
@@ -453,7 +439,7 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
             with torch.no_grad():
                 mu_s0 = state.td.net(s0).view(n_runs, -1, k, p)
             for r in range(n_runs):
-                if not active[r]:
+                if stopped_at[r] is not None:
                     continue
                 e = len(firsts[r])
                 mu0 = (pi_first[r][:, :, None] * mu_s0[r, :e]).sum(dim=1).mean(0)
@@ -479,21 +465,20 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
             pi0_first = [bc_probs_first[r][f] for r, f in enumerate(firsts)]
         yield from successor_features(pi0_next, pi0_first, 0)
         rounds: list[list[dict[str, Any]]] = [[] for _ in range(n_runs)]
-        stopped_at: list[int | None] = [None] * n_runs
         for j in range(1, cfg.rounds + 1):
             # 4. Max-margin weights of every run against its policies so far.
             weights = []
             for r in range(n_runs):
                 w = np.zeros(p)
-                if active[r]:
+                if stopped_at[r] is None:
                     w, margin, lam = max_margin_weights(mu_e[r], np.stack(mus[r]))
                     rounds[r].append(
                         {"round": j, "margin": margin, "mixture_weights": lam.tolist()}
                     )
                     if margin <= cfg.margin_tol and state.nets[r]:
-                        active[r], stopped_at[r] = False, j  # converged: nothing separates μ_E
+                        stopped_at[r] = j  # converged: nothing separates μ_E
                 weights.append(torch.as_tensor(w, dtype=torch.float32))
-            if not any(active):
+            if all(stop is not None for stop in stopped_at):
                 break
             # 5. Batch DQN on each run's implied reward (1 − γ) wᵀφ(s, a).
             state.td = self._new_td(state, k, cfg.dqn_hidden, cfg.dqn_lr)
@@ -503,7 +488,7 @@ class DSFN(Learner[DSFNConfig, DSFNState]):
             state.td_name = f"dqn{j}_td"
             yield Stage(f"dqn_{j}", cfg.dqn_steps, self.dqn_update, state.data, cfg.dqn_batch)
             for r in range(n_runs):
-                if active[r]:
+                if stopped_at[r] is None:
                     state.nets[r].append(state.td.net.module(r))
             g0 = greedy(s0)
             yield from successor_features(

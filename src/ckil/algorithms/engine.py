@@ -53,6 +53,7 @@ __all__ = [
     "Stage",
     "adam",
     "run_stage",
+    "take_rows",
     "wmean",
 ]
 
@@ -148,10 +149,15 @@ class RunData:
         idx = torch.as_tensor(
             np.stack([rng.integers(0, n, size=b) for rng, n in zip(rngs, self.sizes, strict=True)])
         )
-        if idx.shape[0] == 1:
-            return {k: v[0][idx[0]][None] for k, v in self.tensors.items()}
-        runs = torch.arange(idx.shape[0])[:, None]
-        return {k: v[runs, idx] for k, v in self.tensors.items()}
+        return {k: take_rows(v, idx) for k, v in self.tensors.items()}
+
+
+def take_rows(x: Tensor, idx: Tensor) -> Tensor:
+    """``x[r, idx[r]]`` for every run: ``(R, N, ...)`` rows and ``(R, B)`` indices give
+    ``(R, B, ...)`` (one run: a plain index, as an unbatched computation does it)."""
+    if idx.shape[0] == 1:
+        return x[0][idx[0]][None]
+    return x[torch.arange(idx.shape[0])[:, None], idx]
 
 
 def adam(params: Iterable[Tensor], lr: float) -> torch.optim.Adam:
