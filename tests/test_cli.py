@@ -415,3 +415,61 @@ def test_train_checkpoint_resumes_and_refuses_another_training(tmp_path, capsys,
     np.testing.assert_array_equal(
         load_policy(resumed).action_probabilities(s), load_policy(plain).action_probabilities(s)
     )
+
+
+def _self_terminating_parser(argv):
+    """A parser whose one command sends this process SIGTERM, as `kill PID` would."""
+    import argparse
+    import os
+    import signal
+
+    def command(args):
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise AssertionError("SIGTERM did not stop the command")
+
+    p = argparse.ArgumentParser()
+    p.set_defaults(func=command)
+    return p
+
+
+def test_sigterm_stops_a_command_like_ctrl_c_and_the_handler_is_restored(capsys, monkeypatch):
+    import signal
+
+    import ckil.cli
+
+    monkeypatch.setattr(ckil.cli, "build_parser", _self_terminating_parser)
+
+    def before(signum, frame):
+        raise AssertionError("the caller's handler ran inside main")
+
+    old = signal.signal(signal.SIGTERM, before)
+    try:
+        code = main([])
+        _, err = capsys.readouterr()
+        assert code == 143
+        assert err.strip().splitlines() == ["ckil: terminated"]
+        assert signal.getsignal(signal.SIGTERM) is before  # the caller's handler is back
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def test_an_inherited_ignored_sigterm_stays_ignored(capsys, monkeypatch):
+    import signal
+
+    import ckil.cli
+
+    seen = []
+
+    def parser(argv):
+        p = _self_terminating_parser(argv)
+        p.set_defaults(func=lambda args: seen.append(signal.getsignal(signal.SIGTERM)) or 0)
+        return p
+
+    monkeypatch.setattr(ckil.cli, "build_parser", parser)
+    old = signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        assert main([]) == 0
+        assert seen == [signal.SIG_IGN]
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGTERM, old)

@@ -13,7 +13,9 @@ import importlib
 import json
 import logging
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -23,6 +25,8 @@ from ckil.errors import CkilError, ConfigError
 from ckil.fileio import atomic_write_text, check_output, json_default
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+EXIT_TERMINATED = 143  # 128 + SIGTERM
 
 # Modules that add sub-commands: each defines add_commands(subparsers, common, formatter).
 _EXTRA_COMMANDS: list[str] = ["ckil.bench.cli", "ckil.experts.cli"]
@@ -539,8 +543,39 @@ def _scan_flag(argv: Sequence[str], flag: str) -> str | None:
     return None
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived: stop the way Ctrl-C stops (finished work is kept, workers are ended)."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated
+
+
+def _on_sigterm_stop_cleanly() -> Any:
+    """Make SIGTERM (``kill PID``, a scheduler's stop, a container's shutdown) take the Ctrl-C
+    path instead of ending the process where it stands. Returns the handler to restore, or
+    None where nothing was installed: off the main thread, and where SIGTERM was inherited as
+    ignored (the parent asked for that; it is kept)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous is signal.SIG_IGN:
+        return None
+    signal.signal(signal.SIGTERM, _raise_terminated)
+    return previous
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    previous = _on_sigterm_stop_cleanly()
+    try:
+        return _main(argv)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str]) -> int:
     try:
         args = build_parser(argv).parse_args(argv)
         configure_logging(quiet=bool(getattr(args, "json", False)))
@@ -553,9 +588,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f"{err.filename}: " if err.filename else ""
         print(f"ckil: error: {where}{err.strerror or err}", file=sys.stderr)
         return EXIT_USAGE
+    except Terminated:
+        print("ckil: terminated", file=sys.stderr)
+        return EXIT_TERMINATED
     except KeyboardInterrupt:
         print("ckil: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,5 +1,5 @@
-"""Ctrl-C on ``ckil bench --workers 2`` stops the sweep and its workers now, not when the
-workers' tasks end."""
+"""Ctrl-C (SIGINT) or ``kill`` (SIGTERM) on ``ckil bench --workers 2`` stops the sweep and its
+workers now, not when the workers' tasks end, and records the stop in the results file."""
 
 import os
 import signal
@@ -19,7 +19,12 @@ SRC = Path(__file__).resolve().parents[2] / "src"
 
 @pytest.mark.slow
 @pytest.mark.skipif(not HAS_PROC, reason="needs Linux /proc")
-def test_sigint_stops_the_sweep_and_its_workers(bench_env):
+@pytest.mark.parametrize(
+    ("signum", "rc_expected", "message"),
+    [(signal.SIGINT, 130, "ckil: interrupted"), (signal.SIGTERM, 143, "ckil: terminated")],
+    ids=["sigint", "sigterm"],
+)
+def test_a_signal_stops_the_sweep_and_its_workers(bench_env, signum, rc_expected, message):
     env = {
         **os.environ,
         "PYTHONPATH": f"{SRC}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
@@ -41,7 +46,7 @@ def test_sigint_stops_the_sweep_and_its_workers(bench_env):
             time.sleep(0.2)
         assert proc.poll() is None and len(workers) >= 2, "the sweep never started its workers"
         time.sleep(2.0)  # let the workers get into their (100-million-update) tasks
-        os.kill(proc.pid, signal.SIGINT)  # the driver only, as `kill -INT` would
+        os.kill(proc.pid, signum)  # the driver only, as `kill -INT` / `kill` would
         rc = proc.wait(timeout=120)  # before the fix: blocked until the tasks ended
         err = proc.stderr.read().decode()
     finally:
@@ -51,7 +56,7 @@ def test_sigint_stops_the_sweep_and_its_workers(bench_env):
             if alive(w):
                 os.kill(w, signal.SIGKILL)
         proc.stderr.close()
-    assert rc == 130 and "ckil: interrupted" in err
+    assert rc == rc_expected and message in err, err
     deadline = time.time() + 30
     while time.time() < deadline and any(alive(w) for w in workers):
         time.sleep(0.2)
