@@ -316,3 +316,73 @@ def test_explain_ranks_candidates_on_the_tau_they_share():
     assert bc.max_abs == 50.0 and bc.taus == (1, 3)
     b = next(r for r in every if r.config and "`b`" in r.config)
     assert b.common_max_abs == 10.0
+
+
+def test_advantage_compares_ckil_as_the_paper_ran_it_and_well_trained():
+    """Questions 1 and 2: P(CKIL > X) with every method as the paper ran it (its closest
+    configuration) and with every method's Figure 1 default, scored on one normalisation."""
+    env = "CartPole-v1"
+    pc, pb = paper.FIGURE1[env]["CKIL"], paper.FIGURE1[env]["BC"]
+    rows = [ref(env, 500.0, 20.0), ref(env, 0.0, -10.0, variant="start_shift")]
+    for tau in pc:
+        for k in range(10):
+            # as the paper ran them: the configurations that reproduce the paper's curves
+            rows.append(run(env, tau, "ckil[like]", k, pc[tau], algo="ckil"))
+            rows.append(run(env, tau, "bc[raw]", k, pb[tau] + 1.0, algo="bc"))
+    # well trained: the Figure 1 defaults (label = algorithm), far from the paper
+    for k, (c, b) in enumerate([(300.0, 200.0), (300.0, 200.0), (100.0, None)]):
+        rows.append(run(env, 3, "ckil", k, c))
+        if b is not None:
+            rows.append(run(env, 3, "bc", k, b, episodes=50))
+    # not candidates: another pool's data, and the start-shift variant
+    rows.append(run(env, 3, "bc", 5, 0.0, pool=dict(POOL, expert="heuristic")))
+    shifted = run(env, 3, "ckil", 7, 0.0)
+    shifted["variant"] = "start_shift"
+    rows.append(shifted)
+    runs = sr.run_scores(rows, "mine")
+    levels = sr.normal_levels(rows)
+    assert levels == {env: (500.0, 20.0)}
+    rng = np.random.default_rng(0)
+    got = {
+        (r.setting, r.tau, r.baseline): r for r in sr.advantage_rows(runs, levels, rng, 200, "mine")
+    }
+
+    q1 = got[("as the paper ran them", 1, "BC")]
+    assert q1.envs == (env,)
+    assert (q1.poi.point, q1.poi.lo, q1.poi.hi) == (1.0, 1.0, 1.0)  # 455 against 131
+    assert q1.ckil_mean == pytest.approx((pc[1] - 20.0) / 480.0)
+    assert q1.baseline_mean == pytest.approx((pb[1] + 1.0 - 20.0) / 480.0)
+    assert q1.paper_ckil == pytest.approx(sr._paper_norm("normal", env, "CKIL", 1))
+    assert q1.paper_baseline == pytest.approx(sr._paper_norm("normal", env, "BC", 1))
+    assert q1.status == "complete"
+
+    q2 = got[("well trained", 3, "BC")]
+    # CKIL runs 300, 300, 100 against BC runs 200, 200: 4 wins of 6 pairs
+    assert q2.poi.point == pytest.approx(4 / 6)
+    assert q2.poi.lo <= q2.poi.point <= q2.poi.hi
+    assert q2.status == "**incomplete** (2/10 repeats, 50/300 episodes)"
+    assert ("well trained", 1, "BC") not in got  # the defaults ran at τ = 3 only
+    assert not any(r.baseline in ("EDM", "CKIL") for r in got.values())
+
+    md = sr.advantage_section(runs, levels, np.random.default_rng(0), 200, "mine")
+    assert "| as the paper ran them | 1 | BC | 1.00 [1.00, 1.00] |" in md
+    # the paper's BC reaches CKIL's 500 at τ = 15, and bc[raw] is 1 above the paper
+    verdict = "- as the paper ran them, CKIL against BC: CKIL better at τ = 1, 3, 7, 10; BC better at τ = 15."
+    assert verdict in md
+    assert "No comparison yet (no runs of ours): IQ-Learn, EDM, RCAL, VDICE, AVRIL, DSFN." in md
+    assert "| CKIL · CartPole-v1 | `ckil[like]`" in md
+
+
+def test_advantage_scores_a_results_file_without_reference_rows():
+    """The CKIL study's file has no reference rows: its runs are normalised with the given
+    levels, not dropped."""
+    env = "Acrobot-v1"
+    rows = [run(env, 1, "ckil", k, -90.0 + k) for k in range(3)]
+    rows += [run(env, 1, "bc", k, -100.0 - k) for k in range(3)]
+    runs = sr.run_scores(rows, "study")
+    assert all(r.score is None for r in runs)
+    got = sr.advantage_rows(runs, {env: (-80.0, -500.0)}, np.random.default_rng(1), 100, "study")
+    well = [r for r in got if r.setting == "well trained"]
+    assert len(well) == 1 and well[0].poi.point == 1.0
+    assert well[0].ckil_mean == pytest.approx((-89.0 + 500.0) / 420.0)
+    assert sr.advantage_rows(runs, {}, np.random.default_rng(1), 100, "study") == []

@@ -338,6 +338,7 @@ TEMPLATES: dict[str, tuple[str, ...]] = {
         "headline",
         "statistics",
         "explain",
+        "advantage",
         "figure1",
         "figure2",
         "table2",
@@ -505,7 +506,26 @@ def _statistics_section(ctx: ReportContext) -> list[str]:
 def _explain_section(ctx: ReportContext) -> list[str]:
     """The explain-the-paper table: which of our configurations come closest to each of the
     paper's numbers, over this results file and ``explain_with``."""
-    from ckil.bench.stats_report import explain_section, load_result_rows, run_scores
+    from ckil.bench.stats_report import explain_section
+
+    return [explain_section(_explain_runs(ctx)), ""]
+
+
+@register_section("advantage")
+def _advantage_section(ctx: ReportContext) -> list[str]:
+    """Questions 1 and 2 of the paper comparison: P(CKIL > X) for every baseline, with every
+    method as the paper ran it and with every method well trained."""
+    from ckil.bench.stats_report import advantage_section, normal_levels
+
+    rng = np.random.default_rng(ctx.bootstrap_seed)
+    levels = normal_levels(ctx.references)
+    md = advantage_section(_explain_runs(ctx), levels, rng, ctx.bootstrap_reps, ctx.results.stem)
+    return [md, f"Bootstrap generator: `numpy.random.default_rng({ctx.bootstrap_seed})`.", ""]
+
+
+def _explain_runs(ctx: ReportContext) -> list[Any]:
+    """Scored runs of this results file and of every ``explain_with`` file."""
+    from ckil.bench.stats_report import load_result_rows, run_scores
 
     runs = run_scores([*ctx.references, *ctx.latest], ctx.results.stem)
     for extra in ctx.explain_with:
@@ -514,7 +534,7 @@ def _explain_section(ctx: ReportContext) -> list[str]:
         runs += run_scores(
             [*(r for r in other if r["type"] == "reference"), *other_latest], Path(extra).stem
         )
-    return [explain_section(runs), ""]
+    return runs
 
 
 @register_section("protocol")

@@ -54,12 +54,16 @@ from ckil.plotting import pyplot, save_and_close
 __all__ = [
     "PROTOCOL_EPISODES",
     "PROTOCOL_REPEATS",
+    "AdvantageRow",
     "ExplainRow",
     "RunScore",
+    "advantage_rows",
+    "advantage_section",
     "completeness_note",
     "explain_paper",
     "explain_section",
     "load_result_rows",
+    "normal_levels",
     "run_scores",
     "stats_section",
 ]
@@ -1056,3 +1060,239 @@ def _explain_line(r: ExplainRow) -> str:
         f"{', '.join(map(str, r.taus))} | {diffs} | {r.max_abs:.0f} | {r.min_repeats} | "
         f"{status} | {r.candidates} |"
     )
+
+
+# ------------------------------------------------- does CKIL's advantage hold?
+# Issue 13's questions 1 and 2, as numbers: CKIL against every baseline of Figure 1, once
+# with every method as the paper evidently ran it (the closest configuration of ours to the
+# paper's curve, per environment, from :func:`explain_paper`) and once with every method
+# well trained (our Figure 1 defaults). The paper's own numbers are beside them.
+_CKIL_COLUMN = "CKIL"
+
+
+@dataclass(frozen=True)
+class AdvantageRow:
+    """CKIL against one baseline at one τ, in one of the two settings."""
+
+    setting: str  # "as the paper ran them" or "well trained"
+    tau: int
+    baseline: str  # the paper's column name
+    envs: tuple[str, ...]  # the environments where both have runs
+    poi: st.Estimate  # P(CKIL > baseline), averaged over ``envs``
+    ckil_mean: float  # mean over ``envs`` of the mean normalised score
+    baseline_mean: float
+    paper_ckil: float | None  # the paper's normalised means on ``envs``
+    paper_baseline: float | None
+    status: str  # "complete", or what the least complete cell lacks
+
+
+def _score_cells(
+    runs: Iterable[RunScore], experts: Sequence[str], levels: dict[str, tuple[float, float]]
+) -> dict[tuple[str, str, int], np.ndarray]:
+    """(env, config, τ) -> the normalised scores of that configuration's runs (normal
+    variant), every source normalised with the same ``levels`` (env -> (expert, random)):
+    a results file without reference rows of its own (the CKIL study's) is scored too."""
+    acc: dict[tuple[str, str, int], list[float]] = defaultdict(list)
+    for r in runs:
+        if r.variant == "normal" and r.ok and r.expert in experts and r.env_id in levels:
+            expert, random = levels[r.env_id]
+            acc[(r.env_id, r.config, r.tau)].append((r.ret - random) / (expert - random))
+    return {k: np.array(v) for k, v in acc.items()}
+
+
+def _cell_status(runs: Iterable[RunScore]) -> dict[tuple[str, str, int], tuple[int, int]]:
+    """(env, config, τ) -> (finished repeats, fewest evaluation episodes)."""
+    acc: dict[tuple[str, str, int], list[RunScore]] = defaultdict(list)
+    for r in runs:
+        if r.variant == "normal" and r.ok:
+            acc[(r.env_id, r.config, r.tau)].append(r)
+    return {k: (len(v), min(r.n_episodes for r in v)) for k, v in acc.items()}
+
+
+def _well_trained(
+    runs: Iterable[RunScore], source: str, experts: Sequence[str]
+) -> dict[tuple[str, str], str]:
+    """(env, paper column) -> the configuration of our Figure 1 default of that method: the
+    run label equal to the algorithm's name, on full data of an ``experts`` pool, in
+    ``source``."""
+    out = {}
+    for r in runs:
+        col = paper.paper_column(r.algorithm)
+        if (
+            col
+            and r.source == source
+            and r.expert in experts
+            and r.experiment == "figure1"
+            and r.variant == "normal"
+            and r.data == "full"
+            and r.label == r.algorithm
+        ):
+            out[(r.env_id, col)] = r.config
+    return out
+
+
+def advantage_rows(
+    runs: Sequence[RunScore],
+    levels: dict[str, tuple[float, float]],
+    rng: np.random.Generator,
+    reps: int = 2000,
+    source: str = "results",
+    experts: Sequence[str] = ("zoo",),
+) -> list[AdvantageRow]:
+    """P(CKIL > X) with its stratified-bootstrap CI for every Figure 1 baseline X and τ, in
+    both settings. Each environment is a task; an environment counts at a τ where both
+    configurations have runs. ``levels``: env -> (expert, random) return, the one
+    normalisation of every run (see :func:`normal_levels`)."""
+    closest, _ = explain_paper(runs, experts)
+    as_paper = {
+        (r.env_id, r.method): r.config
+        for r in closest
+        if r.config is not None and r.method in paper.FIGURE1.get(r.env_id, {})
+    }
+    settings = {
+        "as the paper ran them": as_paper,
+        "well trained": _well_trained(runs, source, experts),
+    }
+    cells = _score_cells(runs, experts, levels)
+    status = _cell_status(runs)
+    envs_all = sorted(paper.FIGURE1)
+    columns = [c for c in paper.FIGURE1["CartPole-v1"] if c != _CKIL_COLUMN]
+    taus = sorted({t for cols in paper.FIGURE1.values() for pts in cols.values() for t in pts})
+    out = []
+    for setting, chosen in settings.items():
+        for tau in taus:
+            for col in columns:
+                keys = [
+                    (
+                        env,
+                        (env, chosen.get((env, _CKIL_COLUMN), ""), tau),
+                        (env, chosen.get((env, col), ""), tau),
+                    )
+                    for env in envs_all
+                ]
+                keys = [k for k in keys if k[1] in cells and k[2] in cells]
+                if not keys:
+                    continue
+                xs = [cells[k] for _, k, _ in keys]
+                ys = [cells[k] for _, _, k in keys]
+                envs = tuple(e for e, _, _ in keys)
+                p_ck = [_paper_norm("normal", e, _CKIL_COLUMN, tau) for e in envs]
+                p_ba = [_paper_norm("normal", e, col, tau) for e in envs]
+                least = min(status[k] for _, a, b in keys for k in (a, b))
+                out.append(
+                    AdvantageRow(
+                        setting,
+                        tau,
+                        col,
+                        envs,
+                        st.probability_of_improvement(xs, ys, rng, reps),
+                        float(np.mean([x.mean() for x in xs])),
+                        float(np.mean([y.mean() for y in ys])),
+                        None if None in p_ck else float(np.mean(p_ck)),  # type: ignore[arg-type]
+                        None if None in p_ba else float(np.mean(p_ba)),  # type: ignore[arg-type]
+                        _status(*least),
+                    )
+                )
+    return out
+
+
+def _short_env(env: str) -> str:
+    return env.split("-")[0]
+
+
+def normal_levels(
+    rows: Iterable[dict[str, Any]], experts: Sequence[str] = ("zoo",)
+) -> dict[str, tuple[float, float]]:
+    """env -> (expert, random) mean return of the last ``normal``-variant reference row whose
+    pool is of one of ``experts``."""
+    return {
+        env: lv
+        for (env, variant, pool), lv in reference_levels(rows).items()
+        if variant == "normal" and json.loads(pool).get("expert") in experts
+    }
+
+
+def advantage_section(
+    runs: Sequence[RunScore],
+    levels: dict[str, tuple[float, float]],
+    rng: np.random.Generator,
+    reps: int = 2000,
+    source: str = "results",
+    heading: str = "##",
+    experts: Sequence[str] = ("zoo",),
+) -> str:
+    """Markdown: does CKIL's advantage hold against the baselines as the paper ran them, and
+    against well-trained ones? (issue 13, questions 1 and 2)."""
+    rows = advantage_rows(runs, levels, rng, reps, source, experts)
+    closest, _ = explain_paper(runs, experts)
+    md = [
+        f"{heading} Does CKIL's advantage hold? Against the baselines as the paper ran them, "
+        "and against well-trained ones",
+        "",
+        "P(CKIL > X): the probability that a random run of CKIL scores higher than a random "
+        "run of baseline X in the same environment, averaged over the environments where both "
+        "have runs, with a 95% stratified-bootstrap CI. Every run, of every results file searched, "
+        "is normalised with this results file's expert and random levels. **As the paper ran them**: every method, CKIL included, in the configuration "
+        "of ours closest to its curve in the paper (the explain table above, chosen per "
+        "environment on the paper's reported returns; this describes the paper and picks no "
+        f"setting of ours). **Well trained**: our Figure 1 defaults (label = algorithm, full "
+        f"data, `{source}`). Paper: the paper's normalised means on the same environments "
+        "(its Figure 1 read off the plots). A row is as complete as its least complete cell.",
+        "",
+        "| setting | τ | X | P(CKIL > X) [95% CI] | mean score CKIL / X | paper: CKIL / X | "
+        "environments | cells |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        pp = (
+            f"{_fmt(r.paper_ckil)} / {_fmt(r.paper_baseline)}"
+            if r.paper_ckil is not None and r.paper_baseline is not None
+            else "-"
+        )
+        md.append(
+            f"| {r.setting} | {r.tau} | {r.baseline} | {r.poi.fmt(2)} | "
+            f"{r.ckil_mean:.2f} / {r.baseline_mean:.2f} | {pp} | "
+            f"{', '.join(_short_env(e) for e in r.envs)} | {r.status} |"
+        )
+    if not rows:
+        md.append("| - | - | - | no baseline has runs beside CKIL's | - | - | - | - |")
+    md += ["", "Read at a glance (CI entirely above ½: CKIL better; below: X better):", ""]
+    by: dict[tuple[str, str], dict[str, list[int]]] = defaultdict(
+        lambda: {"better": [], "worse": [], "open": []}
+    )
+    for r in rows:
+        kind = "better" if r.poi.lo > 0.5 else "worse" if r.poi.hi < 0.5 else "open"
+        by[(r.setting, r.baseline)][kind].append(r.tau)
+    for (setting, col), d in by.items():
+        parts = [
+            f"{what} at τ = {', '.join(map(str, d[k]))}"
+            for k, what in (
+                ("better", "CKIL better"),
+                ("worse", f"{col} better"),
+                ("open", "no decision"),
+            )
+            if d[k]
+        ]
+        md.append(f"- {setting}, CKIL against {col}: " + "; ".join(parts) + ".")
+    missing = [c for c in paper.FIGURE1["CartPole-v1"] if c != _CKIL_COLUMN]
+    missing = [c for c in missing if not any(r.baseline == c for r in rows)]
+    if missing:
+        md += ["", f"No comparison yet (no runs of ours): {', '.join(missing)}."]
+    chosen = [
+        r for r in closest if r.config is not None and r.method in paper.FIGURE1.get(r.env_id, {})
+    ]
+    md += [
+        "",
+        "<details><summary>The configurations “as the paper ran them”</summary>",
+        "",
+        "| paper row | our closest configuration | max \\|difference\\| | repeats |",
+        "|---|---|---|---|",
+        *[
+            f"| {r.method} · {r.env_id} | {r.config} | {r.common_max_abs:.0f} | {r.min_repeats} |"
+            for r in chosen
+        ],
+        "",
+        "</details>",
+        "",
+    ]
+    return "\n".join(md)
