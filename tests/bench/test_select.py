@@ -22,6 +22,19 @@ def test_a_slice_keeps_the_run_ids_of_the_whole_sweep():
     assert select_runs(runs, {}) == runs
 
 
+def test_a_repeat_slice_now_and_the_rest_later_make_the_whole_cell():
+    runs = expand_runs(load_profile("paper"))
+    cell = {"experiment": ("ablation_lr",), "env": ("Acrobot-v1",), "tau": ("3",)}
+    first = select_runs(runs, {**cell, "repeat": tuple("01234")})
+    rest = select_runs(runs, {**cell, "repeat": tuple("56789")})
+    whole = select_runs(runs, cell)
+    assert sorted(r.repeat for r in first) == sorted(list(range(5)) * 3)  # 3 learning rates
+    assert {r.run_id for r in first} | {r.run_id for r in rest} == {r.run_id for r in whole}
+    assert not {r.run_id for r in first} & {r.run_id for r in rest}
+    with pytest.raises(ConfigError, match="repeat=10 matches no run"):
+        select_runs(runs, {**cell, "repeat": ("10",)})
+
+
 def test_selection_keys_take_the_union_of_repeated_values():
     assert parse_selection(["label=bc", "label=ckil,bc"]) == {"label": ("bc", "ckil")}
 
@@ -30,7 +43,7 @@ def test_selection_keys_take_the_union_of_repeated_values():
     "items, needle",
     [
         (["experiment"], "expected KEY=V1,V2"),
-        (["colour=red"], "KEY one of experiment, env, tau, label, algorithm"),
+        (["colour=red"], "KEY one of experiment, env, tau, label, algorithm, repeat"),
         (["label="], "expected KEY=V1,V2"),
     ],
 )

@@ -129,7 +129,8 @@ def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
             action="append",
             metavar="KEY=V1,V2",
             help="run only this slice of the sweep (repeatable; KEY: experiment, env, tau, label, "
-            "algorithm). Its runs keep their run_id, so the whole sweep later resumes from them",
+            "algorithm, repeat). Its runs keep their run_id, so the whole sweep later resumes "
+            "from them",
         )
 
     with subcommand(

@@ -726,7 +726,7 @@ def expand_runs(cfg: SweepConfig, notices: list[str] | None = None) -> list[RunS
     return runs
 
 
-SELECT_KEYS = ("experiment", "env", "tau", "label", "algorithm")
+SELECT_KEYS = ("experiment", "env", "tau", "label", "algorithm", "repeat")
 
 
 def parse_selection(items: Sequence[str]) -> dict[str, tuple[str, ...]]:
@@ -795,6 +795,7 @@ def select_runs(runs: Sequence[RunSpec], selection: Mapping[str, Sequence[str]])
             "tau": str(r.tau),
             "label": r.label,
             "algorithm": r.algo,
+            "repeat": str(r.repeat),
         }[key]
 
     for key, wanted in selection.items():
