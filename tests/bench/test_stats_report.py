@@ -318,7 +318,7 @@ def test_explain_ranks_candidates_on_the_tau_they_share():
     assert b.common_max_abs == 10.0
 
 
-def test_advantage_compares_ckil_as_the_paper_ran_it_and_well_trained():
+def test_advantage_compares_ckil_as_the_paper_ran_it_and_well_trained(tmp_path):
     """Questions 1 and 2: P(CKIL > X) with every method as the paper ran it (its closest
     configuration) and with every method's Figure 1 default, scored on one normalisation."""
     env = "CartPole-v1"
@@ -355,6 +355,7 @@ def test_advantage_compares_ckil_as_the_paper_ran_it_and_well_trained():
     assert q1.paper_ckil == pytest.approx(sr._paper_norm("normal", env, "CKIL", 1))
     assert q1.paper_baseline == pytest.approx(sr._paper_norm("normal", env, "BC", 1))
     assert q1.status == "complete"
+    assert q1.paper_poi == 1.0  # the paper's CKIL 455 above its BC 130
 
     q2 = got[("well trained", 3, "BC")]
     # CKIL runs 300, 300, 100 against BC runs 200, 200: 4 wins of 6 pairs
@@ -364,8 +365,15 @@ def test_advantage_compares_ckil_as_the_paper_ran_it_and_well_trained():
     assert ("well trained", 1, "BC") not in got  # the defaults ran at τ = 3 only
     assert not any(r.baseline in ("EDM", "CKIL") for r in got.values())
 
-    md = sr.advantage_section(runs, levels, np.random.default_rng(0), 200, "mine")
+    md, figs = sr.advantage_section(
+        runs, levels, np.random.default_rng(0), 200, "mine", out_dir=tmp_path
+    )
+    assert figs == ["advantage_ckil.png"] and (tmp_path / figs[0]).stat().st_size > 0
+    assert "![advantage_ckil.png](advantage_ckil.png)" in md
     assert "| as the paper ran them | 1 | BC | 1.00 [1.00, 1.00] |" in md
+    assert "| as the paper ran them | 15 | BC | 0.00 [0.00, 0.00] |" in md
+    p15 = sr._paper_norm("normal", env, "CKIL", 15)
+    assert f"| {p15:.2f} / {p15:.2f} (0.50) |" in md  # the paper ties at 500
     # the paper's BC reaches CKIL's 500 at τ = 15, and bc[raw] is 1 above the paper
     verdict = "- as the paper ran them, CKIL against BC: CKIL better at τ = 1, 3, 7, 10; BC better at τ = 15."
     assert verdict in md

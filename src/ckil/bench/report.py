@@ -519,7 +519,10 @@ def _advantage_section(ctx: ReportContext) -> list[str]:
 
     rng = np.random.default_rng(ctx.bootstrap_seed)
     levels = normal_levels(ctx.references)
-    md = advantage_section(_explain_runs(ctx), levels, rng, ctx.bootstrap_reps, ctx.results.stem)
+    md, figures = advantage_section(
+        _explain_runs(ctx), levels, rng, ctx.bootstrap_reps, ctx.results.stem, out_dir=ctx.out
+    )
+    ctx.figures.extend(figures)
     return [md, f"Bootstrap generator: `numpy.random.default_rng({ctx.bootstrap_seed})`.", ""]
 
 

@@ -1083,6 +1083,7 @@ class AdvantageRow:
     baseline_mean: float
     paper_ckil: float | None  # the paper's normalised means on ``envs``
     paper_baseline: float | None
+    paper_poi: float | None  # the fraction of ``envs`` where the paper's CKIL mean is higher
     status: str  # "complete", or what the least complete cell lacks
 
 
@@ -1176,8 +1177,6 @@ def advantage_rows(
                 xs = [cells[k] for _, k, _ in keys]
                 ys = [cells[k] for _, _, k in keys]
                 envs = tuple(e for e, _, _ in keys)
-                p_ck = [_paper_norm("normal", e, _CKIL_COLUMN, tau) for e in envs]
-                p_ba = [_paper_norm("normal", e, col, tau) for e in envs]
                 least = min(status[k] for _, a, b in keys for k in (a, b))
                 out.append(
                     AdvantageRow(
@@ -1188,12 +1187,29 @@ def advantage_rows(
                         st.probability_of_improvement(xs, ys, rng, reps),
                         float(np.mean([x.mean() for x in xs])),
                         float(np.mean([y.mean() for y in ys])),
-                        None if None in p_ck else float(np.mean(p_ck)),  # type: ignore[arg-type]
-                        None if None in p_ba else float(np.mean(p_ba)),  # type: ignore[arg-type]
+                        *_paper_comparison(envs, col, tau),
                         _status(*least),
                     )
                 )
     return out
+
+
+def _paper_comparison(
+    envs: Sequence[str], col: str, tau: int
+) -> tuple[float | None, float | None, float | None]:
+    """The paper's normalised means of CKIL and ``col`` on ``envs``, and the fraction of
+    ``envs`` where its CKIL mean is the higher (ties ½); Nones where a value is missing."""
+    ck = [_paper_norm("normal", e, _CKIL_COLUMN, tau) for e in envs]
+    ba = [_paper_norm("normal", e, col, tau) for e in envs]
+    pairs = [(a, b) for a, b in zip(ck, ba, strict=True) if a is not None and b is not None]
+    if len(pairs) < len(envs):
+        return None, None, None
+    wins = [float(a > b) + 0.5 * float(a == b) for a, b in pairs]
+    return (
+        float(np.mean([a for a, _ in pairs])),
+        float(np.mean([b for _, b in pairs])),
+        float(np.mean(wins)),
+    )
 
 
 def _short_env(env: str) -> str:
@@ -1220,11 +1236,14 @@ def advantage_section(
     source: str = "results",
     heading: str = "##",
     experts: Sequence[str] = ("zoo",),
-) -> str:
-    """Markdown: does CKIL's advantage hold against the baselines as the paper ran them, and
-    against well-trained ones? (issue 13, questions 1 and 2)."""
+    out_dir: str | Path | None = None,
+) -> tuple[str, list[str]]:
+    """Markdown of "does CKIL's advantage hold against the baselines as the paper ran them,
+    and against well-trained ones?" (issue 13, questions 1 and 2), and the figure written to
+    ``out_dir`` (none without it, or without rows)."""
     rows = advantage_rows(runs, levels, rng, reps, source, experts)
     closest, _ = explain_paper(runs, experts)
+    figures: list[str] = []
     md = [
         f"{heading} Does CKIL's advantage hold? Against the baselines as the paper ran them, "
         "and against well-trained ones",
@@ -1237,15 +1256,21 @@ def advantage_section(
         "environment on the paper's reported returns; this describes the paper and picks no "
         f"setting of ours). **Well trained**: our Figure 1 defaults (label = algorithm, full "
         f"data, `{source}`). Paper: the paper's normalised means on the same environments "
-        "(its Figure 1 read off the plots). A row is as complete as its least complete cell.",
+        "(its Figure 1 read off the plots), and the fraction of them where the paper's CKIL "
+        "mean is the higher. A row is as complete as its least complete cell.",
         "",
-        "| setting | τ | X | P(CKIL > X) [95% CI] | mean score CKIL / X | paper: CKIL / X | "
-        "environments | cells |",
+        "| setting | τ | X | P(CKIL > X) [95% CI] | mean score CKIL / X | paper: CKIL / X "
+        "(CKIL higher in) | environments | cells |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    if rows and out_dir is not None:
+        name = "advantage_ckil.png"
+        _plot_advantage(rows, Path(out_dir) / name)
+        figures.append(name)
+        md[2:2] = [f"![{name}]({name})", ""]
     for r in rows:
         pp = (
-            f"{_fmt(r.paper_ckil)} / {_fmt(r.paper_baseline)}"
+            f"{_fmt(r.paper_ckil)} / {_fmt(r.paper_baseline)} ({_fmt(r.paper_poi)})"
             if r.paper_ckil is not None and r.paper_baseline is not None
             else "-"
         )
@@ -1295,4 +1320,43 @@ def advantage_section(
         "</details>",
         "",
     ]
-    return "\n".join(md)
+    return "\n".join(md), figures
+
+
+def _plot_advantage(rows: Sequence[AdvantageRow], path: Path) -> None:
+    """One panel per setting: P(CKIL > X) against τ for every baseline X (bar: 95% CI,
+    dot: ours, open diamond: the paper's fraction of environments), ½ dashed."""
+    plt = pyplot()
+    settings = list(dict.fromkeys(r.setting for r in rows))
+    cols = list(dict.fromkeys(r.baseline for r in rows))
+    taus = sorted({r.tau for r in rows})
+    colors = _colors(cols)
+    fig, axes = plt.subplots(1, len(settings), figsize=(5.2 * len(settings), 3.6), sharey=True)
+    axes = np.atleast_1d(axes)
+    width = 0.8 / max(len(cols), 1)
+    for ax, setting in zip(axes, settings, strict=True):
+        for c, col in enumerate(cols):
+            for r in rows:
+                if r.setting != setting or r.baseline != col:
+                    continue
+                x = taus.index(r.tau) + (c - (len(cols) - 1) / 2) * width
+                ax.plot([x, x], [r.poi.lo, r.poi.hi], color=colors[col], lw=4, alpha=0.55)
+                ax.plot([x], [r.poi.point], "o", color=colors[col], ms=4)
+                if r.paper_poi is not None:
+                    ax.plot([x], [r.paper_poi], "D", mfc="none", color=colors[col], ms=5)
+        ax.axhline(0.5, ls="--", color="gray", lw=1)
+        ax.set_xticks(range(len(taus)))
+        ax.set_xticklabels([str(t) for t in taus])
+        ax.set_xlabel("τ (expert trajectories)")
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_title(setting, fontsize=10)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].set_ylabel("P(CKIL > X)")
+    handles = [plt.Line2D([], [], color=colors[c], lw=4, alpha=0.55, label=c) for c in cols]
+    axes[-1].legend(handles=handles, loc="lower right", fontsize=7, ncol=2, frameon=False)
+    fig.suptitle(
+        "CKIL against each baseline X · bar: 95% CI, dot: ours, ◇: paper (fraction of "
+        "environments where its CKIL mean is higher)",
+        fontsize=9,
+    )
+    save_and_close(fig, path, dpi=110)
