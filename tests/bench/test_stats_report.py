@@ -312,10 +312,29 @@ def test_explain_ranks_candidates_on_the_tau_they_share():
     ]
     closest, every = sr.explain_paper(sr.run_scores(rows))
     bc = next(r for r in closest if (r.env_id, r.method) == (env, "BC"))
-    assert "`a`" in bc.config and bc.common_taus == (1,) and bc.common_max_abs == 1.0
+    # b is closer at its one τ, but a covers more of the paper's τ: a is ranked first
+    assert "`a`" in bc.config and bc.common_taus == (1, 3) and bc.common_max_abs == 50.0
     assert bc.max_abs == 50.0 and bc.taus == (1, 3)
     b = next(r for r in every if r.config and "`b`" in r.config)
-    assert b.common_max_abs == 10.0
+    assert b.common_taus == () and b.common_max_abs == 10.0
+
+
+def test_explain_a_short_candidate_does_not_narrow_the_ranking():
+    """A candidate at two τ (the CKIL study's) must not make a curve that is far off at the
+    other τ win: the ranking uses the τ of the best-covered candidates."""
+    env = "CartPole-v1"
+    p = paper.FIGURE1[env]["BC"]
+    rows = []
+    for t, v in p.items():
+        rows.append(run(env, t, "close_everywhere", 0, v + 60.0, algo="bc"))
+        rows.append(run(env, t, "close_early", 0, v + (5.0 if t <= 3 else 400.0), algo="bc"))
+    rows += [run(env, t, "study", 0, p[t] + 100.0, algo="bc") for t in (1, 3)]
+    closest, every = sr.explain_paper(sr.run_scores(rows))
+    bc = next(r for r in closest if (r.env_id, r.method) == (env, "BC"))
+    assert "`close_everywhere`" in bc.config and bc.common_max_abs == 60.0
+    assert bc.common_taus == (1, 3, 7, 10, 15)
+    order = [r.config.split("`")[1] for r in every if r.method == "BC" and r.env_id == env]
+    assert order == ["close_everywhere", "close_early", "study"]
 
 
 def test_advantage_compares_ckil_as_the_paper_ran_it_and_well_trained(tmp_path):

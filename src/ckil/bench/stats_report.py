@@ -949,9 +949,10 @@ def explain_paper(
 ) -> tuple[list[ExplainRow], list[ExplainRow]]:
     """(closest, all): for every (environment, method) row of the paper's Figure 1 and
     Table 2, the configuration of ours with the smallest max |ours − paper|, and every
-    candidate sorted the same way. Candidates are ranked on the τ that all of them share with
-    the paper (a configuration run at fewer τ is not favoured for having fewer chances to
-    differ); ties go to the smaller max over each one's own τ, then to more repeats. Only runs on data of the
+    candidate sorted the same way. Candidates are ranked on the τ of the candidates that
+    cover the most of the paper's τ; a configuration lacking some of those τ is ranked after
+    every one that has them all (it is not favoured for having fewer chances to differ).
+    Ties go to the smaller max over each one's own τ, then to more repeats. Only runs on data of the
     given pool ``experts`` are candidates (the paper's data came from RL-Zoo agents,
     ckil's ``zoo`` experts)."""
     curves = _config_curves(runs, experts)
@@ -979,21 +980,21 @@ def explain_paper(
                     0,
                 )
             )
-        common = sorted(set.intersection(*(set(r.taus) for r in cands))) if cands else []
-        if not common:  # candidates on disjoint τ: each is measured on its own τ
-            cands = [dataclasses.replace(r, common_max_abs=r.max_abs) for r in cands]
-        else:
-            cands = [
-                dataclasses.replace(
-                    r,
-                    common_taus=tuple(common),
-                    common_max_abs=max(
-                        abs(d) for t, d in zip(r.taus, r.differences) if t in common
-                    ),
-                )
-                for r in cands
-            ]
-        cands.sort(key=lambda r: (r.common_max_abs, r.max_abs, -r.min_repeats, r.config or ""))
+        # Rank on the τ of the best-covered candidates; one that lacks some of them is ranked
+        # after every one that has them all (by its own max).
+        most = max((len(r.taus) for r in cands), default=0)
+        best = [set(r.taus) for r in cands if len(r.taus) == most]
+        common = set.intersection(*best) if best else set()
+        cands = [_ranked(r, common) for r in cands]
+        cands.sort(
+            key=lambda r: (
+                not r.common_taus,
+                r.common_max_abs,
+                r.max_abs,
+                -r.min_repeats,
+                r.config or "",
+            )
+        )
         n = len(cands)
         cands = [dataclasses.replace(r, candidates=n) for r in cands]
         every += cands
@@ -1003,6 +1004,20 @@ def explain_paper(
             else ExplainRow(env, _row_name(variant, col), None, (), (), math.nan, 0, 0, 0)
         )
     return closest, every
+
+
+def _ranked(r: ExplainRow, common: set[int]) -> ExplainRow:
+    """``r`` with its ranking distance: the max |ours − paper| over ``common`` if it has all
+    of those τ, else over its own τ (and no ``common_taus``)."""
+    if not common or not common <= set(r.taus):
+        return dataclasses.replace(r, common_taus=(), common_max_abs=r.max_abs)
+    return dataclasses.replace(
+        r,
+        common_taus=tuple(sorted(common)),
+        common_max_abs=max(
+            abs(d) for t, d in zip(r.taus, r.differences, strict=True) if t in common
+        ),
+    )
 
 
 def explain_section(
@@ -1020,9 +1035,11 @@ def explain_section(
         "training budget; for CKIL, the reading) whose mean return over repeats is closest, "
         "measured as the largest |ours − paper| over the τ both have. The paper's Figure 1 "
         "values are read off its plots (±10 CartPole and LunarLander, ±5 Acrobot), so "
-        "distances below that are a match; Table 2 is printed. A configuration run at fewer τ has fewer "
-        "chances to differ, so the candidates of a paper row are ranked on the τ they all "
-        'have ("ranked on τ"); the max over each one\'s own τ is beside it. '
+        "distances below that are a match; Table 2 is printed. A configuration run at fewer τ "
+        "has fewer chances to differ, so the candidates of a paper row are ranked on the τ of "
+        'the candidates that cover the most of them ("ranked on τ"), and one that lacks some '
+        "of those τ is ranked after every one that has them all; the max over each one's own "
+        "τ is beside it. "
         f"Results searched: {', '.join(sources)}; only runs "
         f"on data of the {', '.join(f'`{e}`' for e in experts)} expert pools (the paper's "
         "RL-Zoo experts) are candidates.",
