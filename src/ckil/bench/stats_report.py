@@ -37,7 +37,7 @@ import json
 import math
 import re
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -841,28 +841,36 @@ def _poi_table(g: _Group, poi: dict[Any, Any]) -> list[str]:
 
 def _verdict(poi: dict[Any, Any]) -> list[str]:
     """At a glance: at which τ the 95% CI of P(X > Y) lies above or below one half."""
-    by: dict[tuple[str, str], dict[str, list[int]]] = defaultdict(
-        lambda: {"better": [], "worse": [], "open": []}
-    )
-    for (tau, x, y), (est, _, _) in sorted(poi.items()):
-        kind = "better" if est.lo > 0.5 else "worse" if est.hi < 0.5 else "open"
-        by[(x, y)][kind].append(tau)
+    items = [((x, y), tau, est) for (tau, x, y), (est, _, _) in sorted(poi.items())]
     lines = [
         "Read at a glance (95% CI of P(X > Y) entirely above ½: X better; below: Y better):",
         "",
     ]
-    for (x, y), d in by.items():
-        part = [
-            f"{what} at τ = {', '.join(map(str, d[k]))}"
-            for k, what in (
-                ("better", f"`{x}` better"),
-                ("worse", f"`{y}` better"),
-                ("open", "no decision"),
-            )
-            if d[k]
-        ]
-        lines.append(f"- `{x}` against `{y}`: " + "; ".join(part) + ".")
+    for (x, y), what in _decisions(items).items():
+        lines.append(f"- `{x}` against `{y}`: " + what(f"`{x}`", f"`{y}`") + ".")
     return lines
+
+
+def _decisions(
+    items: Iterable[tuple[Any, int, st.Estimate]],
+) -> dict[Any, Callable[[str, str], str]]:
+    """key -> a phrase maker ``(X name, Y name) -> "X better at τ = ..; no decision at .."``
+    from ``(key, τ, P(X > Y) estimate)`` items: X better where the CI is above ½, Y below."""
+    by: dict[Any, dict[str, list[int]]] = defaultdict(lambda: {"x": [], "y": [], "open": []})
+    for key, tau, est in items:
+        kind = "x" if est.lo > 0.5 else "y" if est.hi < 0.5 else "open"
+        by[key][kind].append(tau)
+
+    def phrase(d: dict[str, list[int]]) -> Callable[[str, str], str]:
+        def make(x: str, y: str) -> str:
+            names = {"x": f"{x} better", "y": f"{y} better", "open": "no decision"}
+            return "; ".join(
+                f"{names[k]} at τ = {', '.join(map(str, d[k]))}" for k in names if d[k]
+            )
+
+        return make
+
+    return {key: phrase(d) for key, d in by.items()}
 
 
 def _paired_table(paired: Sequence[tuple[Any, ...]]) -> list[str]:
@@ -1299,23 +1307,9 @@ def advantage_section(
     if not rows:
         md.append("| - | - | - | no baseline has runs beside CKIL's | - | - | - | - |")
     md += ["", "Read at a glance (CI entirely above ½: CKIL better; below: X better):", ""]
-    by: dict[tuple[str, str], dict[str, list[int]]] = defaultdict(
-        lambda: {"better": [], "worse": [], "open": []}
-    )
-    for r in rows:
-        kind = "better" if r.poi.lo > 0.5 else "worse" if r.poi.hi < 0.5 else "open"
-        by[(r.setting, r.baseline)][kind].append(r.tau)
-    for (setting, col), d in by.items():
-        parts = [
-            f"{what} at τ = {', '.join(map(str, d[k]))}"
-            for k, what in (
-                ("better", "CKIL better"),
-                ("worse", f"{col} better"),
-                ("open", "no decision"),
-            )
-            if d[k]
-        ]
-        md.append(f"- {setting}, CKIL against {col}: " + "; ".join(parts) + ".")
+    items = [((r.setting, r.baseline), r.tau, r.poi) for r in rows]
+    for (setting, col), what in _decisions(items).items():
+        md.append(f"- {setting}, CKIL against {col}: " + what("CKIL", col) + ".")
     missing = [c for c in paper.FIGURE1["CartPole-v1"] if c != _CKIL_COLUMN]
     missing = [c for c in missing if not any(r.baseline == c for r in rows)]
     if missing:
