@@ -380,7 +380,14 @@ def test_advantage_compares_ckil_as_the_paper_ran_it_and_well_trained(tmp_path):
     # CKIL runs 300, 300, 100 against BC runs 200, 200: 4 wins of 6 pairs
     assert q2.poi.point == pytest.approx(4 / 6)
     assert q2.poi.lo <= q2.poi.point <= q2.poi.hi
+    # the least complete of both sides: CKIL's 3 repeats of 300, BC's 2 repeats of 50
     assert q2.status == "**incomplete** (2/10 repeats, 50/300 episodes)"
+    mixed = [r for r in rows if not (r.get("label") == "bc" and r.get("tau") == 3)]
+    mixed += [run(env, 3, "bc", k, 200.0, episodes=100) for k in range(10)]
+    # CKIL: 3 repeats of 300 episodes; BC: 10 repeats of 100. The row lacks both.
+    got2 = sr.advantage_rows(sr.run_scores(mixed, "mine"), levels, rng, 50, "mine")
+    q2b = next(r for r in got2 if (r.setting, r.tau, r.baseline) == ("well trained", 3, "BC"))
+    assert q2b.status == "**incomplete** (3/10 repeats, 100/300 episodes)"
     assert ("well trained", 1, "BC") not in got  # the defaults ran at τ = 3 only
     assert not any(r.baseline in ("EDM", "CKIL") for r in got.values())
 

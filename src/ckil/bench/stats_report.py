@@ -1202,7 +1202,8 @@ def advantage_rows(
                 xs = [cells[k] for _, k, _ in keys]
                 ys = [cells[k] for _, _, k in keys]
                 envs = tuple(e for e, _, _ in keys)
-                least = min(status[k] for _, a, b in keys for k in (a, b))
+                used = [status[k] for _, a, b in keys for k in (a, b)]
+                least = (min(n for n, _ in used), min(e for _, e in used))
                 out.append(
                     AdvantageRow(
                         setting,
