@@ -36,6 +36,7 @@ What is aggregated (choices where the paper is silent)
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections import defaultdict
@@ -298,6 +299,21 @@ class ReportContext:
     bootstrap_seed: int = 0
     bootstrap_reps: int = 2000
 
+    @functools.cached_property
+    def explain_runs(self) -> list[Any]:
+        """Scored runs of this results file and of every ``explain_with`` file (read once
+        for the explain and advantage sections)."""
+        from ckil.bench.stats_report import load_result_rows, run_scores
+
+        runs = run_scores([*self.references, *self.latest], self.results.stem)
+        for extra in self.explain_with:
+            other = load_result_rows(extra)
+            other_latest, _ = _latest([r for r in other if r["type"] == "run"])
+            runs += run_scores(
+                [*(r for r in other if r["type"] == "reference"), *other_latest], Path(extra).stem
+            )
+        return runs
+
     def groups(self) -> list[tuple[tuple[str, str, str], list[dict[str, Any]]]]:
         """Finished runs grouped by (experiment, environment, variant), sorted."""
         g: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
@@ -508,7 +524,7 @@ def _explain_section(ctx: ReportContext) -> list[str]:
     paper's numbers, over this results file and ``explain_with``."""
     from ckil.bench.stats_report import explain_section
 
-    return [explain_section(_explain_runs(ctx)), ""]
+    return [explain_section(ctx.explain_runs), ""]
 
 
 @register_section("advantage")
@@ -520,24 +536,10 @@ def _advantage_section(ctx: ReportContext) -> list[str]:
     rng = np.random.default_rng(ctx.bootstrap_seed)
     levels = normal_levels(ctx.references)
     md, figures = advantage_section(
-        _explain_runs(ctx), levels, rng, ctx.bootstrap_reps, ctx.results.stem, out_dir=ctx.out
+        ctx.explain_runs, levels, rng, ctx.bootstrap_reps, ctx.results.stem, out_dir=ctx.out
     )
     ctx.figures.extend(figures)
     return [md, f"Bootstrap generator: `numpy.random.default_rng({ctx.bootstrap_seed})`.", ""]
-
-
-def _explain_runs(ctx: ReportContext) -> list[Any]:
-    """Scored runs of this results file and of every ``explain_with`` file."""
-    from ckil.bench.stats_report import load_result_rows, run_scores
-
-    runs = run_scores([*ctx.references, *ctx.latest], ctx.results.stem)
-    for extra in ctx.explain_with:
-        other = load_result_rows(extra)
-        other_latest, _ = _latest([r for r in other if r["type"] == "run"])
-        runs += run_scores(
-            [*(r for r in other if r["type"] == "reference"), *other_latest], Path(extra).stem
-        )
-    return runs
 
 
 @register_section("protocol")

@@ -1112,27 +1112,23 @@ class AdvantageRow:
     status: str  # "complete", or what the least complete cell lacks
 
 
-def _score_cells(
+def _cells(
     runs: Iterable[RunScore], experts: Sequence[str], levels: dict[str, tuple[float, float]]
-) -> dict[tuple[str, str, int], np.ndarray]:
-    """(env, config, τ) -> the normalised scores of that configuration's runs (normal
-    variant), every source normalised with the same ``levels`` (env -> (expert, random)):
-    a results file without reference rows of its own (the CKIL study's) is scored too."""
-    acc: dict[tuple[str, str, int], list[float]] = defaultdict(list)
-    for r in runs:
-        if r.variant == "normal" and r.ok and r.expert in experts and r.env_id in levels:
-            expert, random = levels[r.env_id]
-            acc[(r.env_id, r.config, r.tau)].append((r.ret - random) / (expert - random))
-    return {k: np.array(v) for k, v in acc.items()}
-
-
-def _cell_status(runs: Iterable[RunScore]) -> dict[tuple[str, str, int], tuple[int, int]]:
-    """(env, config, τ) -> (finished repeats, fewest evaluation episodes)."""
+) -> dict[tuple[str, str, int], tuple[np.ndarray, int, int]]:
+    """(env, config, τ) -> (the normalised scores of that configuration's runs, finished
+    repeats, fewest evaluation episodes), normal variant. Every source is normalised with
+    the same ``levels`` (env -> (expert, random)), so a results file without reference rows
+    of its own (the CKIL study's) is scored too."""
     acc: dict[tuple[str, str, int], list[RunScore]] = defaultdict(list)
     for r in runs:
-        if r.variant == "normal" and r.ok:
+        if r.variant == "normal" and r.ok and r.expert in experts and r.env_id in levels:
             acc[(r.env_id, r.config, r.tau)].append(r)
-    return {k: (len(v), min(r.n_episodes for r in v)) for k, v in acc.items()}
+    out = {}
+    for k, rs in acc.items():
+        expert, random = levels[k[0]]
+        scores = np.array([(r.ret - random) / (expert - random) for r in rs])
+        out[k] = (scores, len(rs), min(r.n_episodes for r in rs))
+    return out
 
 
 def _well_trained(
@@ -1164,12 +1160,15 @@ def advantage_rows(
     reps: int = 2000,
     source: str = "results",
     experts: Sequence[str] = ("zoo",),
+    closest: Sequence[ExplainRow] | None = None,
 ) -> list[AdvantageRow]:
     """P(CKIL > X) with its stratified-bootstrap CI for every Figure 1 baseline X and τ, in
     both settings. Each environment is a task; an environment counts at a τ where both
     configurations have runs. ``levels``: env -> (expert, random) return, the one
-    normalisation of every run (see :func:`normal_levels`)."""
-    closest, _ = explain_paper(runs, experts)
+    normalisation of every run (see :func:`normal_levels`). ``closest``:
+    :func:`explain_paper`'s first result for these runs, if the caller has it already."""
+    if closest is None:
+        closest, _ = explain_paper(runs, experts)
     as_paper = {
         (r.env_id, r.method): r.config
         for r in closest
@@ -1179,8 +1178,7 @@ def advantage_rows(
         "as the paper ran them": as_paper,
         "well trained": _well_trained(runs, source, experts),
     }
-    cells = _score_cells(runs, experts, levels)
-    status = _cell_status(runs)
+    cells = _cells(runs, experts, levels)
     envs_all = sorted(paper.FIGURE1)
     columns = [c for c in paper.FIGURE1["CartPole-v1"] if c != _CKIL_COLUMN]
     taus = sorted({t for cols in paper.FIGURE1.values() for pts in cols.values() for t in pts})
@@ -1199,11 +1197,11 @@ def advantage_rows(
                 keys = [k for k in keys if k[1] in cells and k[2] in cells]
                 if not keys:
                     continue
-                xs = [cells[k] for _, k, _ in keys]
-                ys = [cells[k] for _, _, k in keys]
+                xs = [cells[k][0] for _, k, _ in keys]
+                ys = [cells[k][0] for _, _, k in keys]
                 envs = tuple(e for e, _, _ in keys)
-                used = [status[k] for _, a, b in keys for k in (a, b)]
-                least = (min(n for n, _ in used), min(e for _, e in used))
+                used = [cells[k] for _, a, b in keys for k in (a, b)]
+                least = (min(n for _, n, _ in used), min(e for _, _, e in used))
                 out.append(
                     AdvantageRow(
                         setting,
@@ -1267,8 +1265,8 @@ def advantage_section(
     """Markdown of "does CKIL's advantage hold against the baselines as the paper ran them,
     and against well-trained ones?" (issue 13, questions 1 and 2), and the figure written to
     ``out_dir`` (none without it, or without rows)."""
-    rows = advantage_rows(runs, levels, rng, reps, source, experts)
     closest, _ = explain_paper(runs, experts)
+    rows = advantage_rows(runs, levels, rng, reps, source, experts, closest)
     figures: list[str] = []
     md = [
         f"{heading} Does CKIL's advantage hold? Against the baselines as the paper ran them, "
