@@ -123,3 +123,43 @@ def test_one_update_logs_its_terms_under_their_names(cartpole, options, penalise
     assert torch.isfinite(terms["J"]).all()
     assert not penalised or (terms["grad_penalty"] >= 0).all()
     assert terms["orth_reg"].item() == pytest.approx(orth, rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"grad_penalty_mode": "none"}, {"gumbel_hard": False}, {"normalize_obs": False}],
+)
+def test_one_backward_pass_gives_the_two_players_their_separate_gradients(
+    cartpole, options, monkeypatch
+):
+    """The update's single backward pass (the actor's actions through reverse_grad) gives
+    bitwise the gradients of the two separate passes it replaced: ν's of J + penalty and the
+    actor's of -J + orthogonal regularisation, on the same minibatch and noise, 2 runs."""
+    import ckil.algorithms.valuedice as vd
+    from ckil.algorithms.engine import Runs
+    from ckil.data import to_transitions
+
+    learner = make_learner("valuedice", batch_size=16, **options)
+    cfg = learner.config
+    data = [to_transitions(cartpole), to_transitions(cartpole, stride=2)]
+
+    def fresh():
+        runs = Runs((3, 4))
+        state = learner.init_state(data, cfg, runs)
+        return state, state.data.sample(runs.rngs, 16)
+
+    state, batch = fresh()
+    learner.update(state, batch, 0)
+    got = [p.grad.clone() for p in state.nu.parameters() + state.actor.parameters()]
+
+    monkeypatch.setattr(vd, "reverse_grad", lambda x: x)  # the plain game, two passes
+    state, batch = fresh()
+    terms, nu_loss, orth = learner.objective(state, batch)
+    nu_params, actor_params = state.nu.parameters(), state.actor.parameters()
+    want = list(torch.autograd.grad(nu_loss.sum(), nu_params, retain_graph=True))
+    want += torch.autograd.grad((-terms["J"] + orth).sum(), actor_params)
+
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert torch.equal(g, w)
+    assert any(float(w.abs().max()) > 0 for w in want[len(nu_params) :])  # the actor moves

@@ -29,8 +29,10 @@ With Δ = ν(s, a_E) − γ·ν(s', ã'_π) and s0 = the expert batch states (as
 
 ν minimises J + ``grad_penalty`` · GP; the actor minimises −J + 1e-4 · orthogonal
 regularisation of its hidden layers (Σ over layers of the squared off-diagonal entries of
-W Wᵀ, the reference's form). The reference computes the log-mean-exp through a
-stop-gradient softmax-weighted mean, which has the same gradient; ckil logs the true J.
+W Wᵀ, the reference's form). Both gradients come from one backward pass: the actor's
+actions enter ν through a gradient reversal (:func:`reverse_grad`). The reference computes
+the log-mean-exp through a stop-gradient softmax-weighted mean, which has the same
+gradient; ckil logs the true J.
 
 Absorbing states
 ----------------
@@ -93,6 +95,7 @@ __all__ = [
     "ValueDICEConfig",
     "actor_action_vector",
     "orthogonal_regularization",
+    "reverse_grad",
     "valuedice_objective",
 ]
 
@@ -167,6 +170,30 @@ def orthogonal_regularization(weights: Sequence[Tensor], coef: float) -> Tensor:
         total = term if total is None else total + term
     assert total is not None
     return coef * total
+
+
+class _ReverseGrad(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, x: Tensor) -> Tensor:
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> Tensor:
+        return -grad
+
+
+def reverse_grad(x: Tensor) -> Tensor:
+    """``x`` in the forward pass; the negated gradient in the backward pass.
+
+    ValueDICE is a min-max game. ν minimises J + penalty and the actor maximises J, and the
+    actor reaches J only through the actions it feeds ν. Passing those actions through this
+    function makes one backward pass of ν's loss + the actor's regulariser give both players
+    their own gradients. The separate passes gave the same ones: negation is exact, and
+    ``tests/algorithms/test_valuedice.py`` checks that the gradients are bitwise equal. The
+    separate passes walked ν's graph twice.
+    """
+    out: Tensor = _ReverseGrad.apply(x)
+    return out
 
 
 def _orthogonal_init(net: nn.Module) -> None:
@@ -264,6 +291,23 @@ class ValueDICE(Learner[ValueDICEConfig, ValueDICEState]):
 
     def update(self, state: ValueDICEState, batch: Batch | None, step: int) -> dict[str, Tensor]:
         assert batch is not None
+        terms, nu_loss, orth = self.objective(state, batch)
+        # One backward pass for both players (see reverse_grad): ν gets the gradient of
+        # J + penalty, the actor that of -J + orthogonal regularisation.
+        params = state.nu.parameters() + state.actor.parameters()
+        grads = torch.autograd.grad((nu_loss + orth).sum(), params)
+        for p, g_ in zip(params, grads, strict=True):
+            p.grad = g_
+        state.nu_opt.step()
+        state.actor_opt.step()
+        return terms
+
+    def objective(
+        self, state: ValueDICEState, batch: Batch
+    ) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+        """The logged terms, ν's loss J + ``grad_penalty`` · GP and the actor's orthogonal
+        regulariser on one minibatch, per run. The actor's actions enter ν through
+        :func:`reverse_grad`, so the actor's gradient of ν's loss is that of -J."""
         c, runs, nu = state.cfg, state.runs, state.nu
 
         def exponential(shape: Sequence[int]) -> Tensor:
@@ -280,8 +324,8 @@ class ValueDICE(Learner[ValueDICEConfig, ValueDICEState]):
         a_pi0 = relaxed(sn)
         a_pi2 = relaxed(sn2)
         x_e = _nu_in(sn, ls, batch["onehot"])
-        x_next = _nu_in(sn2, ls2, a_pi2)
-        x_init = _nu_in(sn, ls, a_pi0)
+        x_next = _nu_in(sn2, ls2, reverse_grad(a_pi2))
+        x_init = _nu_in(sn, ls, reverse_grad(a_pi0))
         j = valuedice_objective(
             nu(x_e).squeeze(-1), nu(x_next).squeeze(-1), nu(x_init).squeeze(-1), c.gamma
         )
@@ -305,18 +349,8 @@ class ValueDICE(Learner[ValueDICEConfig, ValueDICEState]):
             terms["grad_penalty"] = gp
             nu_loss = nu_loss + c.grad_penalty * gp
         orth = orthogonal_regularization(state.actor.weights[:-1], c.orth_reg)
-        actor_loss = -j + orth
         terms["orth_reg"] = orth
-        nu_params, actor_params = nu.parameters(), state.actor.parameters()
-        nu_grads = torch.autograd.grad(nu_loss.sum(), nu_params, retain_graph=True)
-        actor_grads = torch.autograd.grad(actor_loss.sum(), actor_params)
-        for p, g_ in zip(nu_params, nu_grads, strict=True):
-            p.grad = g_
-        for p, g_ in zip(actor_params, actor_grads, strict=True):
-            p.grad = g_
-        state.nu_opt.step()
-        state.actor_opt.step()
-        return terms
+        return terms, nu_loss, orth
 
     def policies(self, state: ValueDICEState, cfg: ValueDICEConfig) -> list[MLPPolicy]:
         return state.mlp.policies()
