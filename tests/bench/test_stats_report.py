@@ -163,6 +163,37 @@ def test_section_complete_run_and_its_numbers(tmp_path):
     assert md == md2
 
 
+def test_an_interval_does_not_move_when_other_cells_gain_runs(tmp_path):
+    """Each estimate resamples with its own keyed generator: adding a method's runs (whose
+    estimates come first in the tables) leaves every existing cell's line as it was."""
+    rows = _full_rows()
+    md, _ = sr.stats_section(rows, tmp_path, np.random.default_rng(0), reps=300)
+    more = list(rows)
+    rng = np.random.default_rng(1)
+    for env in paper.FIGURE1:
+        ex, rd = paper.LEVELS[env]
+        for k in range(10):
+            more.append(run(env, 1, "avril", k, rd + (ex - rd) * rng.uniform(0.2, 0.9)))
+    md2, _ = sr.stats_section(more, tmp_path, np.random.default_rng(0), reps=300)
+    estimates = [ln for ln in md.splitlines() if ln.startswith("| ") and " [" in ln]
+    assert len(estimates) >= 8  # IQM/mean, P(X > Y) and paired lines of bc and ckil
+    new_lines = set(md2.splitlines())
+    assert [ln for ln in estimates if ln not in new_lines] == []
+    assert any(ln.startswith("| 1 | avril |") for ln in new_lines)  # the new cell is there
+
+
+def test_streams_are_keyed_and_reproducible():
+    a, b = sr.Streams(np.random.default_rng(5)), sr.Streams(np.random.default_rng(5))
+    assert a("g", "iqm", 1, "bc").random() == b("g", "iqm", 1, "bc").random()
+    assert a("g", "iqm", 1, "bc").random() != a("g", "iqm", 3, "bc").random()
+    assert (
+        a("g", "iqm", 1, "bc").random()
+        != sr.Streams(np.random.default_rng(6))("g", "iqm", 1, "bc").random()
+    )
+    with pytest.raises(TypeError, match="Generator"):
+        sr.Streams(5)  # type: ignore[arg-type]
+
+
 def test_explain_paper_finds_the_closest_configuration():
     env = "CartPole-v1"
     pts = paper.FIGURE1[env]["BC"]

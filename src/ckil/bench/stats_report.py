@@ -28,6 +28,10 @@ Choices made here (the paper does not say)
 * Paired differences are in return units (the environment's own scale), pairs matched on
   the drawn data (data seed and drawn pool episodes); a run without a partner is counted
   but not used.
+* Every estimate resamples with its own generator (:class:`Streams`), seeded by one draw
+  from the caller's generator and by what it estimates. Rows that land in other cells
+  leave its interval unchanged, so the reports of a sweep in progress differ only where
+  their runs differ.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ import numpy as np
 
 from ckil.bench import paper
 from ckil.bench import stats as st
+from ckil.bench.config import derive_seed
 from ckil.bench.store import read_rows
 from ckil.errors import FormatError
 from ckil.fileio import save_figure
@@ -57,6 +62,7 @@ __all__ = [
     "AdvantageRow",
     "ExplainRow",
     "RunScore",
+    "Streams",
     "advantage_rows",
     "advantage_section",
     "completeness_note",
@@ -384,9 +390,28 @@ def _paper_cols(g: _Group) -> dict[str, str]:
     return {lb: c for lb in g.labels if (c := paper.paper_column(g.algo_of[lb]) or "")}
 
 
+# ----------------------------------------------------------------- bootstrap streams
+class Streams:
+    """One bootstrap generator per estimate, keyed by what it estimates.
+
+    ``Streams(rng)`` takes one draw from ``rng`` as its base seed. ``streams(*key)`` is then
+    a fresh generator for the key: the group, the statistic and its cell (τ, labels,
+    environment). The same key always gives the same generator, whatever else the section
+    estimates, so an interval moves only when its own runs change.
+    """
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError("rng must be a numpy.random.Generator (np.random.default_rng(seed))")
+        self.base = int(rng.integers(2**62))
+
+    def __call__(self, *key: str | int) -> np.random.Generator:
+        return np.random.default_rng([self.base, derive_seed(*key)])
+
+
 # --------------------------------------------------------------------- aggregates
 def _aggregates(
-    g: _Group, rng: np.random.Generator, reps: int
+    g: _Group, streams: Streams, reps: int
 ) -> dict[tuple[int, str], tuple[st.Estimate, st.Estimate, list[str]]]:
     out = {}
     for tau in g.taus:
@@ -395,7 +420,11 @@ def _aggregates(
             if not envs:
                 continue
             t = g.tasks(tau, lb)
-            out[(tau, lb)] = (st.iqm(t, rng, reps), st.aggregate_mean(t, rng, reps), envs)
+            out[(tau, lb)] = (
+                st.iqm(t, streams(g.name, "iqm", tau, lb), reps),
+                st.aggregate_mean(t, streams(g.name, "mean", tau, lb), reps),
+                envs,
+            )
     return out
 
 
@@ -465,7 +494,7 @@ def _thresholds(g: _Group) -> np.ndarray:
     return np.linspace(lo, hi, 121)
 
 
-def _plot_profiles(g: _Group, rng: np.random.Generator, reps: int, path: Path) -> None:
+def _plot_profiles(g: _Group, streams: Streams, reps: int, path: Path) -> None:
     plt = pyplot()
     colors = _colors(g.labels)
     pcols = _paper_cols(g)
@@ -478,7 +507,7 @@ def _plot_profiles(g: _Group, rng: np.random.Generator, reps: int, path: Path) -
             t = g.tasks(tau, lb)
             if not t:
                 continue
-            p, lo, hi = st.performance_profile(t, thr, rng, reps)
+            p, lo, hi = st.performance_profile(t, thr, streams(g.name, "profile", tau, lb), reps)
             ax.plot(thr, p, color=colors[lb], lw=1.4, label=f"{lb} (ours)")
             ax.fill_between(thr, lo, hi, color=colors[lb], alpha=0.15, linewidth=0)
             col = pcols.get(lb)
@@ -524,7 +553,7 @@ def _pairs(g: _Group) -> list[tuple[str, str]]:
 
 
 def _poi(
-    g: _Group, rng: np.random.Generator, reps: int
+    g: _Group, streams: Streams, reps: int
 ) -> dict[tuple[int, str, str], tuple[st.Estimate, list[str], float | None]]:
     out = {}
     pcols = _paper_cols(g)
@@ -534,7 +563,10 @@ def _poi(
             if not envs:
                 continue
             est = st.probability_of_improvement(
-                g.tasks(tau, x, envs), g.tasks(tau, y, envs), rng, reps
+                g.tasks(tau, x, envs),
+                g.tasks(tau, y, envs),
+                streams(g.name, "poi", tau, x, y),
+                reps,
             )
             pv = None
             cx, cy = pcols.get(x), pcols.get(y)
@@ -581,7 +613,7 @@ def _plot_poi(g: _Group, poi: dict[Any, Any], path: Path) -> None:
 
 # ----------------------------------------------------------------- paired differences
 def _paired(
-    g: _Group, rng: np.random.Generator, reps: int
+    g: _Group, streams: Streams, reps: int
 ) -> list[tuple[str, int, str, str, st.Estimate | None, int, int, str, float | None]]:
     bcs = [lb for lb in g.labels if g.algo_of[lb] == "bc"]
     if not bcs:
@@ -601,7 +633,8 @@ def _paired(
                 est = None
                 if pairs:
                     a = np.array(pairs)
-                    est = st.paired_difference(a[:, 0], a[:, 1], rng, reps)
+                    key = (g.name, "paired", env, tau, lb, bc)
+                    est = st.paired_difference(a[:, 0], a[:, 1], streams(*key), reps)
                 pd = None
                 cx, cb = pcols.get(lb), pcols.get(bc)
                 if cx and cb:
@@ -642,8 +675,7 @@ def stats_section(
 ) -> tuple[str, list[str]]:
     """Markdown of the statistics section and the names of the figures written to
     ``out_dir``. ``rows``: reference rows and each run's latest row."""
-    if not isinstance(rng, np.random.Generator):
-        raise TypeError("rng must be a numpy.random.Generator (np.random.default_rng(seed))")
+    streams = Streams(rng)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runs = run_scores(rows, source)
@@ -655,23 +687,27 @@ def stats_section(
         md += ["No group of runs has reference levels to normalise with.", ""]
         return "\n".join(md), figures
     md += [_READ_ME, "", *_completeness(runs), "", *_levels_table(rows, groups), ""]
-    md += [f"Bootstrap: {reps} resamples per estimate, one numpy Generator for the section.", ""]
+    md += [
+        f"Bootstrap: {reps} resamples per estimate, each estimate from its own generator "
+        "keyed by its cell (runs added to other cells leave its interval unchanged).",
+        "",
+    ]
     for g in groups:
         md += [f"{hh} {g.title}", "", f"Tasks: {', '.join(g.envs)}.", ""]
-        agg = _aggregates(g, rng, reps)
+        agg = _aggregates(g, streams, reps)
         p1 = f"stats_{g.name}_aggregate.png"
         _plot_aggregate(g, agg, out / p1)
         p2 = f"stats_{g.name}_profiles.png"
-        _plot_profiles(g, rng, reps, out / p2)
+        _plot_profiles(g, streams, reps, out / p2)
         figures += [p1, p2]
         md += [f"![{p1}]({p1})", "", *_aggregate_table(g, agg), "", f"![{p2}]({p2})", ""]
-        poi = _poi(g, rng, reps)
+        poi = _poi(g, streams, reps)
         if poi:
             p3 = f"stats_{g.name}_poi.png"
             _plot_poi(g, poi, out / p3)
             figures.append(p3)
             md += [f"![{p3}]({p3})", "", *_poi_table(g, poi), "", *_verdict(poi), ""]
-        paired = _paired(g, rng, reps)
+        paired = _paired(g, streams, reps)
         if paired:
             md += [*_paired_table(paired), ""]
     return "\n".join(md), figures
@@ -1167,6 +1203,7 @@ def advantage_rows(
     configurations have runs. ``levels``: env -> (expert, random) return, the one
     normalisation of every run (see :func:`normal_levels`). ``closest``:
     :func:`explain_paper`'s first result for these runs, if the caller has it already."""
+    streams = Streams(rng)
     if closest is None:
         closest, _ = explain_paper(runs, experts)
     as_paper = {
@@ -1208,7 +1245,9 @@ def advantage_rows(
                         tau,
                         col,
                         envs,
-                        st.probability_of_improvement(xs, ys, rng, reps),
+                        st.probability_of_improvement(
+                            xs, ys, streams("advantage", setting, tau, col), reps
+                        ),
                         float(np.mean([x.mean() for x in xs])),
                         float(np.mean([y.mean() for y in ys])),
                         *_paper_comparison(envs, col, tau),
