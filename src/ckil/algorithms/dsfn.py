@@ -31,7 +31,11 @@ Abbeel & Ng's max-margin apprenticeship loop, made batch and deep:
 Choices and deviations
 ----------------------
 * π_0 is the uniform policy (Abbeel & Ng); ``initial_policy="bc"`` uses the pre-trained
-  policy head instead.
+  policy head instead, as the reference code does (``pi_0 = pi_bc`` in its ``src/run.py``).
+  The reference's loop also stops once a policy agrees with 80 % of the expert's actions,
+  and it returns a mixture of its policies, π_0 included. Neither is modelled here: the
+  mixture is not a Markov policy (see "Output" above), and the benchmark profile's
+  ``explain_dsfn_reference`` runs the BC start with ``output="closest"``.
 * Feature expectations, successor features and rewards are in units of (1 − γ) (discounted
   averages, not sums). The max-margin solution and the greedy policies are unchanged by this
   scaling; it keeps the regression targets O(1).
