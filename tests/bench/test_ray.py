@@ -54,3 +54,30 @@ def test_ray_rows_equal_process_pool_rows(bench_env):
         np.testing.assert_array_equal(
             load_policy(p).action_probabilities(probe), load_policy(r).action_probabilities(probe)
         )
+
+
+def test_a_worker_with_other_ckil_source_stops_the_sweep():
+    """The check every Ray task runs first (no Ray needed): another source hash than the
+    driver's is a one-line CkilError naming both, and nothing is trained."""
+    from ckil.bench.runner import _check_same_source, _ray_task, source_hash
+    from ckil.errors import CkilError
+
+    with pytest.raises(CkilError, match=r"runs ckil source \w{12} from .*driver runs 000000000000"):
+        _ray_task([], None, False, source="000000000000")
+    _check_same_source(source_hash())  # the same source passes
+    _check_same_source(None)  # and a caller that names none is not checked
+
+
+@pytest.mark.ray
+def test_ray_sweep_reports_a_source_mismatch_in_one_line(bench_env, monkeypatch):
+    """A driver whose ckil source differs from its workers' (simulated on the driver's side)
+    gets the workers' CkilError itself, not Ray's wrapped traceback, and no run rows."""
+    from ckil.bench import runner
+    from ckil.errors import CkilError
+
+    cfg = parse_config({**SWEEP, "repeats": 1, "taus": [1]})
+    monkeypatch.setattr(runner, "source_hash", lambda: "000000000000")
+    with pytest.raises(CkilError) as info:
+        run_sweep(cfg, "m.jsonl", workers=1, ray=True, progress=False)
+    assert "driver runs 000000000000" in str(info.value) and "\n" not in str(info.value)
+    assert not [r for r in read_rows("m.jsonl") if r["type"] == "run"]

@@ -457,10 +457,30 @@ def reference_row(ref: dict[str, Any], pool: Any) -> dict[str, Any]:
 
 # -------------------------------------------------------------------------- sweeps
 def _ray_task(
-    specs: list[RunSpec], pool: Any, save_policy: bool
-) -> list[tuple[dict[str, Any], bytes | None]]:  # pragma: no cover - runs inside Ray
+    specs: list[RunSpec], pool: Any, save_policy: bool, source: str | None = None
+) -> list[tuple[dict[str, Any], bytes | None]]:
+    """One task of a Ray sweep. ``source``: the driver's :func:`source_hash`; a worker
+    whose ckil differs stops the sweep instead of adding rows of other code to it."""
+    _check_same_source(source)
     _init_worker(1)
     return execute_group(specs, pool=pool, save_policy=save_policy)
+
+
+def _check_same_source(expected: str | None) -> None:
+    """Raise :class:`CkilError` if this process's ckil source is not ``expected``.
+
+    A Ray worker imports ckil from its own node and working directory. A ckil installed
+    differently there, or a relative ``PYTHONPATH`` that the workers resolve elsewhere,
+    would otherwise train with other code than the driver's, silently."""
+    got = source_hash()
+    if expected is not None and got != expected:
+        import ckil
+
+        raise CkilError(
+            f"a Ray worker on {socket.gethostname()} runs ckil source {got} from "
+            f"{Path(ckil.__file__).parent}, but the driver runs {expected}: install the same "
+            "ckil on every node (an editable install or an absolute PYTHONPATH)"
+        )
 
 
 def run_sweep(
@@ -737,16 +757,26 @@ def _run_ray(
     try:
         task = ray.remote(num_cpus=1)(_ray_task)
         refs = {k: ray.put(v) for k, v in pools.items()}
+        source = source_hash()
         pending = [
             task.remote(
-                specs, refs[stable_hash([specs[0].env_id, specs[0].pool])], cfg.save_policies
+                specs,
+                refs[stable_hash([specs[0].env_id, specs[0].pool])],
+                cfg.save_policies,
+                source,
             )
             for specs in groups
         ]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                for row, blob in ray.get(ref):
+                try:
+                    out = ray.get(ref)
+                except ray.exceptions.RayTaskError as e:
+                    if isinstance(e.cause, CkilError):  # its one line, not Ray's traceback
+                        raise e.cause from None
+                    raise
+                for row, blob in out:
                     finish(row, blob)
     except BaseException:
         for ref in locals().get("pending", []):
