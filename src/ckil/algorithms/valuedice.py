@@ -188,9 +188,9 @@ def reverse_grad(x: Tensor) -> Tensor:
     ValueDICE is a min-max game. ν minimises J + penalty and the actor maximises J, and the
     actor reaches J only through the actions it feeds ν. Passing those actions through this
     function makes one backward pass of ν's loss + the actor's regulariser give both players
-    their own gradients. The separate passes gave the same ones: negation is exact, and
-    ``tests/algorithms/test_valuedice.py`` checks that the gradients are bitwise equal. The
-    separate passes walked ν's graph twice.
+    their own gradients. They are bitwise the gradients of two separate passes, one per
+    player (negation is exact; ``tests/algorithms/test_valuedice.py`` checks it), but ν's
+    graph is walked once instead of twice.
     """
     out: Tensor = _ReverseGrad.apply(x)
     return out
