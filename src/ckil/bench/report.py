@@ -944,13 +944,17 @@ def _protocol(
 
 def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
     """Per experiment: what its runs cost in worker seconds (a batched run is charged its
-    share of the batch's training plus its own evaluation), and when its rows landed."""
-    by_exp: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for r in latest:
-        if "run_wall_s" in r:
-            by_exp[r["experiment"]].append(r)
-    if not by_exp:
+    share of the batch's training plus its own evaluation), and when its rows landed; then
+    the same cost per algorithm, training and evaluation apart, which is what an estimate
+    of the rest of a sweep multiplies."""
+    timed = [r for r in latest if "run_wall_s" in r]
+    if not timed:
         return []
+    by_exp: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    by_algo: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in timed:
+        by_exp[r["experiment"]].append(r)
+        by_algo[r.get("algorithm", "?")].append(r)
     lines = [
         "### Wall time per experiment",
         "",
@@ -970,6 +974,24 @@ def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
         first, last = (stamps[0], stamps[-1]) if stamps else ("-", "-")
         lines.append(
             f"| {exp} | {len(rs)} | {total:.0f} | {ev:.0f} | {total / len(rs):.1f} | {first} | {last} |"
+        )
+    lines += [
+        "",
+        "### Wall time per algorithm",
+        "",
+        "The same worker seconds by algorithm over every experiment, per run: the rest of a run "
+        "after its evaluation is its share of the (batched) training. Evaluation episodes differ "
+        "between experiments (300, or 100 for the explain candidates).",
+        "",
+        "| algorithm | runs | total (s) | training per run (s) | evaluation per run (s) |",
+        "|---|---|---|---|---|",
+    ]
+    for algo in sorted(by_algo):
+        rs = by_algo[algo]
+        total = sum(float(r["run_wall_s"]) for r in rs)
+        ev = sum(float(r.get("eval_wall_s", 0.0)) for r in rs)
+        lines.append(
+            f"| {algo} | {len(rs)} | {total:.0f} | {(total - ev) / len(rs):.1f} | {ev / len(rs):.1f} |"
         )
     lines.append("")
     return lines
