@@ -966,10 +966,15 @@ def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
         "| experiment | runs | total (s) | evaluation (s) | per run (s) | first row | last row |",
         "|---|---|---|---|---|---|---|",
     ]
+
+    def cost(rs: list[dict[str, Any]]) -> tuple[float, float]:
+        """Worker seconds of these runs in all, and of their evaluation."""
+        total = sum(float(r["run_wall_s"]) for r in rs)
+        return total, sum(float(r.get("eval_wall_s", 0.0)) for r in rs)
+
     for exp in sorted(by_exp, key=lambda e: min(r.get("finished_at", "") for r in by_exp[e])):
         rs = by_exp[exp]
-        total = sum(float(r["run_wall_s"]) for r in rs)
-        ev = sum(float(r.get("eval_wall_s", 0.0)) for r in rs)
+        total, ev = cost(rs)
         stamps = sorted(r["finished_at"] for r in rs if r.get("finished_at"))
         first, last = (stamps[0], stamps[-1]) if stamps else ("-", "-")
         lines.append(
@@ -988,8 +993,7 @@ def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
     ]
     for algo in sorted(by_algo):
         rs = by_algo[algo]
-        total = sum(float(r["run_wall_s"]) for r in rs)
-        ev = sum(float(r.get("eval_wall_s", 0.0)) for r in rs)
+        total, ev = cost(rs)
         lines.append(
             f"| {algo} | {len(rs)} | {total:.0f} | {(total - ev) / len(rs):.1f} | {ev / len(rs):.1f} |"
         )
