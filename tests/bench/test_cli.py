@@ -41,6 +41,10 @@ def test_quick_profile_then_report(bench_env, capsys):
     for r in runs:
         assert RUN_KEYS <= set(r)
         assert r["versions"]["ckil"] and r["versions"]["torch"]
+        # which CPU kernels trained it (rows of two machines differ by float rounding)
+        import torch
+
+        assert r["versions"]["cpu"].endswith(" " + torch.backends.cpu.get_cpu_capability())
         assert len(r["eval"]["returns"]) == 20 == r["eval"]["n_episodes"]
         assert r["eval"]["mean"] == pytest.approx(np.mean(r["eval"]["returns"]))
         assert len(r["episodes"]) == r["tau"]

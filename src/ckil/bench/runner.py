@@ -87,9 +87,19 @@ def source_hash() -> str:
     return h.hexdigest()[:12]
 
 
+def cpu_kernels() -> str:
+    """The machine's architecture and the CPU kernels torch dispatches to on it, e.g.
+    ``"x86_64 AVX512"``. Two machines with the same code and versions but different kernels
+    round differently, so their trainings agree only up to float rounding (docs/benchmark.md,
+    "What reproduces bitwise")."""
+    import torch
+
+    return f"{platform.machine() or 'unknown'} {torch.backends.cpu.get_cpu_capability()}"
+
+
 def versions() -> dict[str, str]:
     """ckil (its version and :func:`source_hash`), Python and library versions of this
-    process."""
+    process, and its CPU kernels (:func:`cpu_kernels`)."""
     from importlib import metadata
 
     import ckil
@@ -98,6 +108,7 @@ def versions() -> dict[str, str]:
         "ckil": ckil.__version__,
         "ckil_source": source_hash(),
         "python": platform.python_version(),
+        "cpu": cpu_kernels(),
     }
     for pkg in ("torch", "numpy", "gymnasium", "scipy", "box2d", "stable-baselines3", "ray"):
         try:
