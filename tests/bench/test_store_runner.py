@@ -63,3 +63,39 @@ def test_worker_threads_split_the_cores(monkeypatch):
     assert worker_threads(1) == 16 and worker_threads(4) == 4 and worker_threads(32) == 1
     monkeypatch.setenv("OMP_NUM_THREADS", "2")
     assert worker_threads(4) == 2
+
+
+def test_a_run_row_records_what_the_learner_chose_while_training(bench_env):
+    """``train_info`` is the learner's log.info: here CKIL's held-out bandwidth selection
+    (a scale from its grid, scored on every candidate) and the bandwidth trained with it."""
+    from ckil.bench.config import expand_runs, parse_config
+    from ckil.bench.runner import execute_run
+
+    raw = {
+        "name": "x",
+        "repeats": 1,
+        "taus": [3],
+        "eval_episodes": 2,
+        "eval_n_envs": 2,
+        "pool": {"expert": "heuristic", "size": 5},
+        "algorithms": [{"algo": "ckil", "overrides": {"steps": 5}}],
+        "experiments": [{"name": "e", "envs": ["CartPole-v1"]}],
+    }
+    (spec,) = expand_runs(parse_config(raw, "x.toml"))
+    row, _ = execute_run(spec, save_policy=False)
+    assert row["status"] == "ok", row.get("error")
+    info = row["train_info"]
+    sel = info["scale_selection"]
+    assert sel["chosen"] in sel["grid"] and len(sel["brier"]) == len(sel["grid"])
+    assert info["bandwidth"]["scale"] == sel["chosen"] and info["bandwidth"]["h1"] > 0
+
+
+def test_train_info_keeps_what_json_cannot_hold_as_its_repr():
+    from ckil.bench.runner import _train_info
+
+    class Odd:
+        def __repr__(self) -> str:
+            return "Odd()"
+
+    out = _train_info({"a": np.arange(3), "b": np.float32(0.5), "c": Odd(), 4: {"d": [1]}})
+    assert out == {"a": [0, 1, 2], "b": 0.5, "c": "Odd()", "4": {"d": [1]}}

@@ -28,6 +28,7 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
+import json
 import logging
 import os
 import platform
@@ -53,6 +54,7 @@ from ckil.bench.config import (
 from ckil.bench.store import ResultsStore
 from ckil.data.transitions import Transitions
 from ckil.errors import CkilError
+from ckil.fileio import json_default
 
 __all__ = [
     "checkpoint_folder",
@@ -378,6 +380,19 @@ def _prepare(spec: RunSpec, row: dict[str, Any], pool: Any, cache: str | None) -
     return _Prepared(trans, make_learner(spec.algo, preset=spec.preset, **overrides), pool, idx)
 
 
+def _train_info(info: dict[str, Any]) -> dict[str, Any]:
+    """The learner's ``log.info`` (what it chose or measured while training: CKIL's bandwidth
+    and scale selection, DSFN's mixture weights, ...) as JSON values; an entry JSON cannot
+    hold is kept as its ``repr``, never dropped."""
+    out: dict[str, Any] = {}
+    for k, v in info.items():
+        try:
+            out[str(k)] = json.loads(json.dumps(v, default=json_default, allow_nan=True))
+        except (TypeError, ValueError):
+            out[str(k)] = repr(v)
+    return out
+
+
 def _evaluate_and_save(
     spec: RunSpec, row: dict[str, Any], prep: _Prepared, fit: FitResult, save_policy: bool
 ) -> bytes | None:
@@ -390,6 +405,7 @@ def _evaluate_and_save(
     row["train_wall_s"] = fit.wall_time_s
     last = fit.log.last()
     row["final_log"] = {k: v for k, v in last.items() if k != "step"}
+    row["train_info"] = _train_info(fit.log.info)
     t0 = time.perf_counter()
     res = evaluate(
         fit.policy,
