@@ -383,9 +383,12 @@ def _prepare(spec: RunSpec, row: dict[str, Any], pool: Any, cache: str | None) -
 def _train_info(info: dict[str, Any]) -> dict[str, Any]:
     """The learner's ``log.info`` (what it chose or measured while training: CKIL's bandwidth
     and scale selection, DSFN's mixture weights, ...) as JSON values; an entry JSON cannot
-    hold is kept as its ``repr``, never dropped."""
+    hold is kept as its ``repr``, never dropped. ``batched_runs`` is left to the row's own
+    field of that name."""
     out: dict[str, Any] = {}
     for k, v in info.items():
+        if k == "batched_runs":
+            continue
         try:
             out[str(k)] = json.loads(json.dumps(v, default=json_default, allow_nan=True))
         except (TypeError, ValueError):
