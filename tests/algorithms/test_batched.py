@@ -81,6 +81,30 @@ def test_ckil_runs_of_different_sizes_batch_like_alone(weighting, cartpole_demos
         )
 
 
+def test_valuedice_runs_smaller_than_the_minibatch_batch_like_alone(cartpole_demos):
+    """Three runs with 250, 167 and 125 transitions and a minibatch of 200: the first draws
+    200 rows per update, the others all of theirs (a ragged, masked batch), in one batched
+    model; each run's terms and policy equal the run trained alone."""
+    data = [to_transitions(cartpole_demos, stride=s) for s in (4, 6, 8)]
+    sizes = [len(d) + int(d.terminated.sum()) for d in data]
+    assert sizes[0] > 200 > sizes[1] > sizes[2]
+    opts = {"steps": 5, "batch_size": 200, "actor_lr": 1e-3, "log_every": 1}
+    seeds = [1, 2, 3]
+    together = make_learner("valuedice", **opts).fit_many(data, seeds)
+    probe = data[0].states
+    for d, seed, res in zip(data, seeds, together):
+        alone = make_learner("valuedice", **opts, seed=seed).fit(d)
+        assert res.log.info["batched_runs"] == 3
+        for term in ("J", "grad_penalty", "orth_reg"):
+            assert len(res.log.column(term)) == 5
+            np.testing.assert_allclose(
+                res.log.column(term), alone.log.column(term), rtol=1e-5, atol=2e-6
+            )
+        np.testing.assert_allclose(
+            res.policy.scores(probe), alone.policy.scores(probe), rtol=1e-4, atol=1e-5
+        )
+
+
 def test_every_algorithm_is_batched_or_says_why():
     from ckil.algorithms import available_algorithms
 

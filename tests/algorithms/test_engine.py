@@ -73,6 +73,30 @@ def test_runs_draw_from_their_own_generators():
     assert (short.sample(Runs((0, 1)).rngs, 2)["x"][0] < 3).all()
 
 
+def test_a_ragged_batch_draws_what_each_run_draws_alone_and_masks_the_rest():
+    short = RunData.stack([{"x": np.arange(3)}, {"x": 10 + np.arange(6)}])
+    batch = short.sample(Runs((0, 1)).rngs, 4, ragged=True)
+    # run 0 has 3 rows: it draws 3 indices (as alone, min(4, 3)), padded with row 0
+    want0 = np.random.default_rng(0).integers(0, 3, 3)
+    want1 = 10 + np.random.default_rng(1).integers(0, 6, 4)
+    np.testing.assert_array_equal(batch["x"][0].numpy(), np.append(want0, 0))
+    np.testing.assert_array_equal(batch["x"][1].numpy(), want1)
+    np.testing.assert_array_equal(batch["mask"].numpy(), [[1, 1, 1, 0], [1, 1, 1, 1]])
+    # equal sizes: a plain batch, no mask
+    assert "mask" not in short.sample(Runs((0, 1)).rngs, 2, ragged=True)
+
+
+def test_ragged_draws_match_each_runs_own_stream():
+    runs = Runs((3, 4))
+    x = runs.exponential((4, 2), rows=[2, 4])
+    alone = [Runs((3,)).exponential((2, 2))[0], Runs((4,)).exponential((4, 2))[0]]
+    torch.testing.assert_close(x[0, :2], alone[0], rtol=0, atol=0)
+    torch.testing.assert_close(x[1], alone[1], rtol=0, atol=0)
+    assert (x[0, 2:] == 1).all()  # padding rows
+    u = Runs((3, 4)).rand((4, 1), rows=[2, 4])
+    torch.testing.assert_close(u[0, :2], Runs((3,)).rand((2, 1))[0], rtol=0, atol=0)
+
+
 def test_stacked_mlp_matches_its_modules():
     runs = Runs((0, 1, 2))
     net = StackedMLP.build(runs, 3, 2, (5, 4), "elu")

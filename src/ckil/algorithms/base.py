@@ -307,6 +307,10 @@ class Learner(Generic[C, S]):
     presets: ClassVar[Mapping[str, Mapping[str, Any]]] = {}
     #: whether :meth:`fit_many` may train several runs in one batched model
     batchable: ClassVar[bool] = False
+    #: whether :meth:`update` honours a ragged batch's ``"mask"``
+    #: (:meth:`~ckil.algorithms.engine.RunData.sample`), so that runs with less data than
+    #: the minibatch batch with the others instead of training alone
+    ragged: ClassVar[bool] = False
     #: how divergence errors name the bounded terms of :meth:`limits`
     labels: ClassVar[Mapping[str, str]] = {}
     #: whether a fit can save checkpoints and resume from them
@@ -348,6 +352,7 @@ class Learner(Generic[C, S]):
             int(getattr(cfg, "batch_size")),  # noqa: B009
             self.limits(cfg),
             self.labels,
+            self.ragged,
         )
 
     def limits(self, cfg: C) -> dict[str, float]:
@@ -361,7 +366,9 @@ class Learner(Generic[C, S]):
     def group_key(self, data: Transitions, cfg: C) -> Hashable:
         """Runs with equal keys may share a batched model (:meth:`fit_many`). The default,
         the effective minibatch size, suits learners that sample ``cfg.batch_size`` rows of
-        the transitions."""
+        the transitions; a ``ragged`` learner batches every run (key ``None``)."""
+        if self.ragged:
+            return None
         return min(int(getattr(cfg, "batch_size", len(data))), len(data))
 
     # ----------------------------------------------------------------- fitting

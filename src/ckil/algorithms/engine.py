@@ -8,7 +8,10 @@ this module does the rest, the same way for every algorithm:
   Networks are initialised per run under that run's torch generator, so a run's initial
   weights, minibatches and noise depend on its own seed only.
 * :class:`RunData`: per-run sample sets stacked on a run axis; :meth:`RunData.sample` draws
-  each run's minibatch indices from its own generator (uniform, with replacement).
+  each run's minibatch indices from its own generator (uniform, with replacement). Runs
+  whose data are smaller than the minibatch draw fewer rows; a stage marked ``ragged``
+  trains such runs together, its batches padded to the largest run's size with a
+  ``"mask"`` of the real rows (:func:`masked_mean`).
 * :class:`StackedMLP`: R independent MLPs whose parameters carry a leading run axis; a
   forward pass is one batched matmul per layer. One Adam over the stacked parameters is R
   independent Adams (Adam is elementwise and nothing couples the runs).
@@ -52,6 +55,7 @@ __all__ = [
     "StackedMLP",
     "Stage",
     "adam",
+    "masked_mean",
     "run_stage",
     "take_rows",
     "wmean",
@@ -101,13 +105,41 @@ class Runs:
         for log, v in zip(self.logs, values, strict=True):
             log.info[key] = v
 
-    def randn(self, shape: Sequence[int]) -> Tensor:
-        """``(R, *shape)`` standard normals, run r from its own generator."""
-        return torch.stack([torch.randn(*shape, generator=g) for g in self.generators])
+    def randn(self, shape: Sequence[int], rows: Sequence[int] | None = None) -> Tensor:
+        """``(R, *shape)`` standard normals, run r from its own generator (``rows``: see
+        :meth:`exponential`)."""
+        return self._draw(lambda sh, g: torch.randn(*sh, generator=g), shape, rows)
 
-    def rand(self, shape: Sequence[int]) -> Tensor:
-        """``(R, *shape)`` Uniform(0, 1), run r from its own generator."""
-        return torch.stack([torch.rand(*shape, generator=g) for g in self.generators])
+    def rand(self, shape: Sequence[int], rows: Sequence[int] | None = None) -> Tensor:
+        """``(R, *shape)`` Uniform(0, 1), run r from its own generator (``rows``: see
+        :meth:`exponential`)."""
+        return self._draw(lambda sh, g: torch.rand(*sh, generator=g), shape, rows)
+
+    def exponential(self, shape: Sequence[int], rows: Sequence[int] | None = None) -> Tensor:
+        """``(R, *shape)`` Exp(1) draws, run r from its own generator.
+
+        ``rows``: run r draws only ``rows[r]`` rows (the first axis of ``shape``), as many as
+        its own minibatch has (a ragged batch, :meth:`RunData.sample`), so it draws what it
+        would draw trained alone; the rest of its rows are filled with ones, for padding
+        rows the loss masks out."""
+        return self._draw(lambda sh, g: torch.empty(*sh).exponential_(generator=g), shape, rows)
+
+    def _draw(
+        self,
+        draw: Callable[[Sequence[int], torch.Generator], Tensor],
+        shape: Sequence[int],
+        rows: Sequence[int] | None,
+    ) -> Tensor:
+        if rows is None:
+            return torch.stack([draw(shape, g) for g in self.generators])
+        shape = tuple(shape)
+        out = []
+        for g, n in zip(self.generators, rows, strict=True):
+            x = draw((int(n), *shape[1:]), g)
+            if n < shape[0]:
+                x = torch.cat([x, x.new_ones((shape[0] - int(n), *shape[1:]))])
+            out.append(x)
+        return torch.stack(out)
 
 
 # -------------------------------------------------------------------------- run data
@@ -142,14 +174,34 @@ class RunData:
             raise ValueError(f"runs disagree on the minibatch size: {sorted(sizes)}")
         return sizes.pop()
 
-    def sample(self, rngs: Sequence[np.random.Generator], batch_size: int) -> Batch:
+    def sample(
+        self, rngs: Sequence[np.random.Generator], batch_size: int, ragged: bool = False
+    ) -> Batch:
         """Each run's ``min(batch_size, n_r)`` indices from its own generator, with
-        replacement, and the rows they select."""
-        b = self.batch_size(batch_size)
-        idx = torch.as_tensor(
-            np.stack([rng.integers(0, n, size=b) for rng, n in zip(rngs, self.sizes, strict=True)])
-        )
-        return {k: take_rows(v, idx) for k, v in self.tensors.items()}
+        replacement, and the rows they select.
+
+        Where those sizes differ, ``ragged=True`` pads every run's indices to the largest
+        size with row 0 and adds ``"mask"``, ``(R, B)``: 1 for a drawn row, 0 for padding.
+        Each run draws exactly the indices it draws trained alone. Without ``ragged`` the
+        sizes must agree (:meth:`batch_size`). A batch whose sizes agree has no mask."""
+        per_run = [min(int(batch_size), n) for n in self.sizes]
+        if not ragged or len(set(per_run)) == 1:
+            b = self.batch_size(batch_size)
+            idx = torch.as_tensor(
+                np.stack(
+                    [rng.integers(0, n, size=b) for rng, n in zip(rngs, self.sizes, strict=True)]
+                )
+            )
+            return {k: take_rows(v, idx) for k, v in self.tensors.items()}
+        b = max(per_run)
+        rows = np.zeros((len(per_run), b), dtype=np.int64)
+        mask = torch.zeros(len(per_run), b)
+        for r, (rng, n, m) in enumerate(zip(rngs, self.sizes, per_run, strict=True)):
+            rows[r, :m] = rng.integers(0, n, size=m)
+            mask[r, :m] = 1.0
+        batch = {k: take_rows(v, torch.as_tensor(rows)) for k, v in self.tensors.items()}
+        batch["mask"] = mask
+        return batch
 
 
 def take_rows(x: Tensor, idx: Tensor) -> Tensor:
@@ -170,6 +222,14 @@ def adam(params: Iterable[Tensor], lr: float) -> torch.optim.Adam:
 def wmean(x: Tensor) -> Tensor:
     """Mean over the batch axis (axis 1) of ``(R, B, ...)`` per-sample values: ``(R, ...)``."""
     return x.mean(dim=1)
+
+
+def masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
+    """Mean over the last axis of ``(R, B)`` values, counting only the rows ``mask`` (``(R, B)``,
+    1 or 0; a ragged batch's ``"mask"``) marks; ``None``: the plain mean."""
+    if mask is None:
+        return x.mean(dim=-1)
+    return (x * mask).sum(dim=-1) / mask.sum(dim=-1)
 
 
 # ----------------------------------------------------------------------- stacked MLP
@@ -385,6 +445,8 @@ class Stage(Generic[S]):
 
     ``data`` is the sample set minibatches of ``batch_size`` rows are drawn from (``None``:
     ``update`` gets ``None`` and uses the state as it is, e.g. full-batch descent).
+    ``ragged``: runs with less data than ``batch_size`` may draw fewer rows than the others;
+    the batch then carries a ``"mask"`` (:meth:`RunData.sample`) that ``update`` honours.
     ``update`` returns its loss terms as ``(R,)`` tensors (detached or not; they are read
     only at log points). ``limits`` maps a term name to the largest ``|value|`` it may
     reach before training stops with a divergence error (for terms that can run away while
@@ -399,6 +461,7 @@ class Stage(Generic[S]):
     batch_size: int = 0
     limits: Mapping[str, float] = field(default_factory=dict)
     labels: Mapping[str, str] = field(default_factory=dict)
+    ragged: bool = False
 
 
 def run_stage(
@@ -425,7 +488,9 @@ def run_stage(
     try:
         for t in range(first, n):
             batch = (
-                stage.data.sample(runs.rngs, stage.batch_size) if stage.data is not None else None
+                stage.data.sample(runs.rngs, stage.batch_size, stage.ragged)
+                if stage.data is not None
+                else None
             )
             terms = stage.update(state, batch, t)
             if t % log_every == 0 or t == n - 1:

@@ -70,7 +70,11 @@ Defaults and deviations
   :class:`~ckil.policies.MLPPolicy` is the actor.
 * Final checkpoint; no model selection.
 * Batched runs: each run draws its own minibatches, Gumbel noise and interpolation weights
-  from its own generators.
+  from its own generators. A run with fewer rows than the minibatch (transitions plus
+  absorbing rows) draws all it has, min(256, n), as it would alone; its batch is padded to
+  the cell's largest and the padding is masked out of every mean and of the log-mean-exp
+  (a ragged batch, ``ckil.algorithms.engine``), so small data sets of different sizes still
+  train in one batched model.
 """
 
 from __future__ import annotations
@@ -86,7 +90,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ckil.algorithms.base import Learner, RunConfig, option
-from ckil.algorithms.engine import Batch, MLPRuns, RunData, Runs, StackedMLP, adam
+from ckil.algorithms.engine import (
+    Batch,
+    MLPRuns,
+    RunData,
+    Runs,
+    StackedMLP,
+    adam,
+    masked_mean,
+)
 from ckil.data.transitions import Transitions
 from ckil.policies import MLPPolicy, build_mlp
 
@@ -126,13 +138,18 @@ class ValueDICEConfig(RunConfig):
 
 
 def valuedice_objective(
-    nu_expert: Tensor, nu_next: Tensor, nu_init: Tensor, gamma: float
+    nu_expert: Tensor, nu_next: Tensor, nu_init: Tensor, gamma: float, mask: Tensor | None = None
 ) -> Tensor:
     """J = log mean exp(ν(s,a_E) − γ ν(s',a'_π)) − (1 − γ) mean ν(s0, a0_π), the means over
-    the last (batch) axis: ``(R, B)`` inputs give ``(R,)``."""
+    the last (batch) axis: ``(R, B)`` inputs give ``(R,)``. ``mask`` (``(R, B)``, a ragged
+    batch's): only the rows it marks count."""
     diff = nu_expert - gamma * nu_next
-    nonlinear = torch.logsumexp(diff, dim=-1) - math.log(diff.shape[-1])
-    return nonlinear - (1.0 - gamma) * nu_init.mean(dim=-1)
+    if mask is None:
+        nonlinear = torch.logsumexp(diff, dim=-1) - math.log(diff.shape[-1])
+    else:
+        kept = diff.masked_fill(mask == 0, -math.inf)
+        nonlinear = torch.logsumexp(kept, dim=-1) - torch.log(mask.sum(dim=-1))
+    return nonlinear - (1.0 - gamma) * masked_mean(nu_init, mask)
 
 
 def actor_action_vector(
@@ -256,9 +273,7 @@ class ValueDICE(Learner[ValueDICEConfig, ValueDICEState]):
         "ckil_paper": {"steps": 10_000},
     }
     batchable = True
-
-    def group_key(self, data: Transitions, cfg: ValueDICEConfig) -> Any:
-        return min(cfg.batch_size, len(data) + int(data.terminated.sum()))
+    ragged = True  # runs smaller than the minibatch batch with the others (masked)
 
     def init_state(
         self, data: Sequence[Transitions], cfg: ValueDICEConfig, runs: Runs
@@ -309,11 +324,11 @@ class ValueDICE(Learner[ValueDICEConfig, ValueDICEState]):
         regulariser on one minibatch, per run. The actor's actions enter ν through
         :func:`reverse_grad`, so the actor's gradient of ν's loss is that of -J."""
         c, runs, nu = state.cfg, state.runs, state.nu
+        mask = batch.get("mask")  # a ragged batch: the rows each run really drew
+        rows = None if mask is None else [int(n) for n in mask.sum(dim=1)]
 
         def exponential(shape: Sequence[int]) -> Tensor:
-            return torch.stack(
-                [torch.empty(*shape).exponential_(generator=g) for g in runs.generators]
-            )
+            return runs.exponential(shape, rows)
 
         def relaxed(sn: Tensor) -> Tensor:
             return actor_action_vector(
@@ -327,14 +342,14 @@ class ValueDICE(Learner[ValueDICEConfig, ValueDICEState]):
         x_next = _nu_in(sn2, ls2, reverse_grad(a_pi2))
         x_init = _nu_in(sn, ls, reverse_grad(a_pi0))
         j = valuedice_objective(
-            nu(x_e).squeeze(-1), nu(x_next).squeeze(-1), nu(x_init).squeeze(-1), c.gamma
+            nu(x_e).squeeze(-1), nu(x_next).squeeze(-1), nu(x_init).squeeze(-1), c.gamma, mask
         )
         terms = {"J": j}
         nu_loss = j
         if c.grad_penalty_mode == "interpolate" and c.grad_penalty > 0:
             kn = batch["known2"]
             a2_ref = batch["onehot2"] * kn + a_pi2.detach() * (1.0 - kn)
-            alpha = runs.rand((sn.shape[1], 1))
+            alpha = runs.rand((sn.shape[1], 1), rows)
             x_pi = _nu_in(sn, ls, a_pi0.detach())
             x_pi2 = _nu_in(sn2, ls2, a_pi2.detach())
             inter = torch.cat(
@@ -345,7 +360,8 @@ class ValueDICE(Learner[ValueDICEConfig, ValueDICEState]):
                 dim=1,
             ).requires_grad_(True)
             (g,) = torch.autograd.grad(nu(inter).sum(), inter, create_graph=True)
-            gp = ((torch.linalg.norm(g + 1e-8, dim=-1) - 1.0) ** 2).mean(dim=-1)
+            both = None if mask is None else torch.cat([mask, mask], dim=1)
+            gp = masked_mean((torch.linalg.norm(g + 1e-8, dim=-1) - 1.0) ** 2, both)
             terms["grad_penalty"] = gp
             nu_loss = nu_loss + c.grad_penalty * gp
         orth = orthogonal_regularization(state.actor.weights[:-1], c.orth_reg)
