@@ -382,7 +382,7 @@ def _prepare(spec: RunSpec, row: dict[str, Any], pool: Any, cache: str | None) -
 
 def _train_info(info: dict[str, Any]) -> dict[str, Any]:
     """The learner's ``log.info`` (what it chose or measured while training: CKIL's bandwidth
-    and scale selection, DSFN's mixture weights, ...) as JSON values; an entry JSON cannot
+    and scale selection, DSFN's feature distances, ...) as JSON values; an entry JSON cannot
     hold is kept as its ``repr``, never dropped. ``batched_runs`` is left to the row's own
     field of that name."""
     out: dict[str, Any] = {}
