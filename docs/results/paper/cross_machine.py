@@ -1,0 +1,68 @@
+"""Rows of one run spec trained on two machines: Figure 1's CKIL rows against the ablation
+rows at the ablated default (λ = 0.001), which are the same runs (data, seeds, config) but
+for the experiment name. Prints the markdown table of README.md, "Reproducibility across
+machines".
+
+    python docs/results/paper/cross_machine.py [docs/results/paper/results.jsonl]
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import statistics
+import sys
+from pathlib import Path
+
+DEFAULT = Path(__file__).with_name("results.jsonl")
+
+
+def main(path: Path) -> None:
+    rows = [json.loads(line) for line in path.read_text().splitlines() if '"run"' in line]
+    rows = [r for r in rows if r.get("type") == "run" and r.get("status") == "ok"]
+    fig = {
+        (r["env_id"], r["tau"], r["repeat"], r["label"]): r
+        for r in rows
+        if r["experiment"] == "figure1"
+    }
+    spread: dict[tuple[str, int, str], list[float]] = collections.defaultdict(list)
+    for (env, tau, _, label), r in fig.items():
+        spread[(env, tau, label)].append(r["eval"]["mean"])
+    pairs: dict[tuple[str, str], list[tuple[int, float, float, bool]]] = collections.defaultdict(
+        list
+    )
+    for r in rows:
+        a = r.get("ablation")
+        if not a or a["param"] != "lam" or a["value"] != 0.001:
+            continue
+        base = r["label"].split(" ")[0]
+        f = fig[(r["env_id"], r["tau"], r["repeat"], base)]
+        assert f["seeds"] == r["seeds"] and f["episodes"] == r["episodes"]
+        assert f["algo_config"] == r["algo_config"]
+        same = f["eval"]["returns"] == r["eval"]["returns"]
+        pairs[(base, r["env_id"])].append((r["tau"], f["eval"]["mean"], r["eval"]["mean"], same))
+    print(
+        "| configuration | environment | runs | identical returns | abs. run difference: median"
+        " / max | largest abs. cell-mean difference (τ) | that cell's std over Figure 1's repeats |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for (label, env), v in sorted(pairs.items()):
+        diffs = [abs(b - a) for _, a, b, _ in v]
+        cells: dict[int, tuple[list[float], list[float]]] = collections.defaultdict(
+            lambda: ([], [])
+        )
+        for tau, a, b, _ in v:
+            cells[tau][0].append(a)
+            cells[tau][1].append(b)
+        cell = {t: abs(statistics.mean(b) - statistics.mean(a)) for t, (a, b) in cells.items()}
+        t = max(cell, key=cell.__getitem__)
+        sd = statistics.stdev(spread[(env, t, label)])
+        print(
+            f"| `{label}` | {env} | {len(v)} | {sum(s for *_, s in v)} | "
+            f"{statistics.median(diffs):.1f} / {max(diffs):.1f} | {cell[t]:.1f} (τ = {t}) | "
+            f"{sd:.1f} |"
+        )
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]) if len(sys.argv) > 1 else DEFAULT)
