@@ -185,22 +185,15 @@ class RunData:
         Each run draws exactly the indices it draws trained alone. Without ``ragged`` the
         sizes must agree (:meth:`batch_size`). A batch whose sizes agree has no mask."""
         per_run = [min(int(batch_size), n) for n in self.sizes]
-        if not ragged or len(set(per_run)) == 1:
-            b = self.batch_size(batch_size)
-            idx = torch.as_tensor(
-                np.stack(
-                    [rng.integers(0, n, size=b) for rng, n in zip(rngs, self.sizes, strict=True)]
-                )
-            )
-            return {k: take_rows(v, idx) for k, v in self.tensors.items()}
+        if not ragged:
+            self.batch_size(batch_size)  # the sizes must agree
         b = max(per_run)
-        rows = np.zeros((len(per_run), b), dtype=np.int64)
-        mask = torch.zeros(len(per_run), b)
+        idx = np.zeros((len(per_run), b), dtype=np.int64)
         for r, (rng, n, m) in enumerate(zip(rngs, self.sizes, per_run, strict=True)):
-            rows[r, :m] = rng.integers(0, n, size=m)
-            mask[r, :m] = 1.0
-        batch = {k: take_rows(v, torch.as_tensor(rows)) for k, v in self.tensors.items()}
-        batch["mask"] = mask
+            idx[r, :m] = rng.integers(0, n, size=m)
+        batch = {k: take_rows(v, torch.as_tensor(idx)) for k, v in self.tensors.items()}
+        if min(per_run) < b:
+            batch["mask"] = (torch.arange(b)[None, :] < torch.tensor(per_run)[:, None]).float()
         return batch
 
 
