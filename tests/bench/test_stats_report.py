@@ -316,6 +316,21 @@ def test_report_cli_statistics_options(tmp_path, capsys):
     assert err.count("\n") == 1 and "nope.jsonl" in err
 
 
+def test_explain_paper_never_picks_an_ablation_run():
+    env = "CartPole-v1"
+    rows = []
+    for tau, v in paper.FIGURE1[env]["BC"].items():
+        rows.append(run(env, tau, "bc", 0, v + 30.0))
+        exact = run(env, tau, "bc lr=0.1", 0, v, algo="bc", cfg={"steps": 100, "lr": 0.1})
+        exact["experiment"] = "ablation_lr"
+        exact["ablation"] = {"param": "lr", "value": 0.1}
+        rows.append(exact)
+    closest, every = sr.explain_paper(sr.run_scores(rows, "mine"))
+    (row,) = [r for r in closest if r.env_id == env and r.method == "BC"]
+    assert row.max_abs == pytest.approx(30.0)  # the plain run, not the exact ablation run
+    assert all("lr" not in r.config for r in every if r.env_id == env and r.method == "BC")
+
+
 def test_explain_paper_covers_table2_rows():
     env = "LunarLander-v3"
     rows = []

@@ -1,7 +1,7 @@
 """Rows of one run spec trained on two machines: Figure 1's CKIL rows against the ablation
 rows at the ablated default (λ = 0.001), which are the same runs (data, seeds, config) but
 for the experiment name. Prints the markdown table of README.md, "Reproducibility across
-machines".
+machines", then the same check on one machine (:func:`same_machine`).
 
     python docs/results/paper/cross_machine.py [docs/results/paper/results.jsonl]
 """
@@ -62,6 +62,30 @@ def main(path: Path) -> None:
             f"{statistics.median(diffs):.1f} / {max(diffs):.1f} | {cell[t]:.1f} (τ = {t}) | "
             f"{sd:.1f} |"
         )
+    same_machine(rows)
+
+
+def same_machine(rows: list[dict]) -> None:
+    """The same run spec trained in different tasks on this machine: each ablation's
+    default value (λ = 0.001, lr = 0.01, hidden 64-32) is one run spec in all three of its
+    experiments. Prints how many of the specs trained more than once gave identical
+    returns in every copy."""
+    default = {"lam": 0.001, "lr": 0.01, "hidden": [64, 32]}
+    copies: dict[tuple, list[dict]] = collections.defaultdict(list)
+    for r in rows:
+        a = r.get("ablation")
+        if a and a["value"] == default[a["param"]]:
+            key = (r["label"].split(" ")[0], r["env_id"], r["tau"], r["repeat"])
+            copies[key].append(r)
+    multi = [c for c in copies.values() if len(c) > 1]
+    for c in multi:  # one run spec: the same data, seeds and config in every copy
+        assert all(x["seeds"] == c[0]["seeds"] and x["episodes"] == c[0]["episodes"] for x in c)
+        assert all(x["algo_config"] == c[0]["algo_config"] for x in c)
+    same = sum(all(x["eval"]["returns"] == c[0]["eval"]["returns"] for x in c) for c in multi)
+    print(
+        f"\nsame machine: {same} of {len(multi)} run specs trained in 2-3 ablation experiments"
+        " gave identical returns in every copy"
+    )
 
 
 if __name__ == "__main__":

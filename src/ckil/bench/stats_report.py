@@ -98,6 +98,7 @@ class RunScore:
     score: float | None  # normalised score, None without reference levels or if failed
     n_episodes: int
     ok: bool
+    ablation: bool = False  # a row of an ablation grid (one hyperparameter varied)
 
 
 # ------------------------------------------------------------------------ reading rows
@@ -257,6 +258,7 @@ def run_scores(rows: Sequence[dict[str, Any]], source: str = "results") -> list[
                 score=score,
                 n_episodes=int(r["eval"]["n_episodes"]) if ok else 0,
                 ok=ok,
+                ablation=bool(r.get("ablation")),
             )
         )
     return out
@@ -973,7 +975,7 @@ def _config_curves(
     )
     for r in runs:
         col = paper.paper_column(r.algorithm)
-        if r.ok and col and r.expert in experts:
+        if r.ok and col and r.expert in experts and not r.ablation:
             acc[(r.variant, r.env_id, col, r.config)][r.tau].append(r)
     return {
         k: {
@@ -998,7 +1000,9 @@ def explain_paper(
     every one that has them all (it is not favoured for having fewer chances to differ).
     Ties go to the smaller max over each one's own τ, then to more repeats. Only runs on data of the
     given pool ``experts`` are candidates (the paper's data came from RL-Zoo agents,
-    ckil's ``zoo`` experts)."""
+    ckil's ``zoo`` experts), and no ablation run is: an ablation grid varies one
+    hyperparameter around a configuration for analysis, and picking its value closest to
+    the paper would select on seed noise (CKIL's λ has no effect, docs/results/paper)."""
     curves = _config_curves(runs, experts)
     closest: list[ExplainRow] = []
     every: list[ExplainRow] = []
