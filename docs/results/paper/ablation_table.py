@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import statistics
 from pathlib import Path
+
+from ckil.bench.store import read_rows
 
 DEFAULT = Path(__file__).with_name("results.jsonl")
 TAUS = (1, 3, 7, 10, 15)
@@ -79,9 +80,7 @@ def main() -> None:
     ap.add_argument("--preset", choices=sorted(EXPERIMENTS), default="default")
     ap.add_argument("--std", action="store_true", help="add the std over repeats")
     args = ap.parse_args()
-    lines = args.results.read_text().splitlines()
-    rows = [json.loads(line) for line in lines if '"run"' in line]
-    print("\n".join(table(rows, EXPERIMENTS[args.preset], args.std)))
+    print("\n".join(table(read_rows(args.results), EXPERIMENTS[args.preset], args.std)))
 
 
 if __name__ == "__main__":

@@ -9,17 +9,17 @@ machines", then the same check on one machine (:func:`same_machine`).
 from __future__ import annotations
 
 import collections
-import json
 import statistics
 import sys
 from pathlib import Path
+
+from ckil.bench.store import read_rows
 
 DEFAULT = Path(__file__).with_name("results.jsonl")
 
 
 def main(path: Path) -> None:
-    rows = [json.loads(line) for line in path.read_text().splitlines() if '"run"' in line]
-    rows = [r for r in rows if r.get("type") == "run" and r.get("status") == "ok"]
+    rows = [r for r in read_rows(path) if r.get("type") == "run" and r.get("status") == "ok"]
     fig = {
         (r["env_id"], r["tau"], r["repeat"], r["label"]): r
         for r in rows
