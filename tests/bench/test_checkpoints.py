@@ -9,7 +9,13 @@ import pytest
 
 from ckil.bench import parse_config, read_rows, run_sweep
 from ckil.bench.config import expand_runs
-from ckil.bench.runner import _prepare, checkpoint_folder, group_runs, task_checkpoint
+from ckil.bench.runner import (
+    _prepare,
+    checkpoint_folder,
+    group_runs,
+    resumed_first,
+    task_checkpoint,
+)
 
 SWEEP = {
     "name": "checkpoints",
@@ -79,3 +85,37 @@ def test_a_killed_task_resumes_from_its_checkpoint(bench_env, monkeypatch, group
         assert resumed[rid]["status"] == row["status"] == "ok"
         np.testing.assert_array_equal(resumed[rid]["eval"]["returns"], row["eval"]["returns"])
         assert resumed[rid]["final_log"] == row["final_log"]
+
+
+def test_a_resumed_sweep_finishes_its_checkpointed_task_first(bench_env):
+    """The second cell was half-trained when the sweep died: the rerun trains it before the
+    first cell, which it has not started (without the reordering its rows would land last)."""
+    cfg = parse_config({**SWEEP, "taus": [1, 3]})
+    folder = checkpoint_folder(bench_env / "killed.jsonl")
+    groups = group_runs(expand_runs(cfg, []), True)
+    assert [g[0].tau for g in groups] == [1, 3]
+    prepared = [_prepare(s, {}, None, None) for s in groups[1]]
+
+    def kill(event):
+        if event.step >= 30:
+            raise Kill()
+
+    folder.mkdir()
+    with pytest.raises(Kill):
+        prepared[0].learner.fit_many(
+            [p.trans for p in prepared],
+            [p.learner.config.seed for p in prepared],
+            checkpoint=task_checkpoint(groups[1], folder),
+            checkpoint_every=20,
+            callbacks=[kill],
+        )
+    assert [g[0].tau for g in resumed_first(groups, folder)] == [3, 1]
+    assert resumed_first(groups, bench_env / "nowhere") == groups
+
+    rows = [
+        r
+        for r in read_rows(run_sweep(cfg, "killed.jsonl", progress=False)["results"])
+        if r["type"] == "run"
+    ]
+    assert [r["tau"] for r in rows] == [3, 3, 1, 1]
+    assert not folder.exists()

@@ -62,6 +62,7 @@ __all__ = [
     "execute_run",
     "group_runs",
     "remove_task_checkpoints",
+    "resumed_first",
     "run_sweep",
     "task_checkpoint",
     "versions",
@@ -209,6 +210,27 @@ def task_checkpoint(specs: list[RunSpec], directory: str | Path | None) -> Path 
         else "group-" + stable_hash([s.run_id for s in specs])[:24]
     )
     return Path(directory) / f"{key}.safetensors"
+
+
+def resumed_first(groups: list[list[RunSpec]], directory: str | Path | None) -> list[list[RunSpec]]:
+    """``groups`` with the tasks that have a checkpoint in ``directory`` first, each part in
+    its own order: a resumed sweep finishes its half-trained tasks before it starts new
+    ones, so an interrupted sweep's cells complete sooner across sessions."""
+    if directory is None or not Path(directory).is_dir():
+        return groups
+    started = [t for t in groups if _has_checkpoint(t, directory)]
+    if started:
+        logger.info(
+            f"{len(started)} task(s) resume from a checkpoint in {directory}; they go first"
+        )
+    return started + [t for t in groups if not _has_checkpoint(t, directory)]
+
+
+def _has_checkpoint(specs: list[RunSpec], directory: str | Path) -> bool:
+    paths = [task_checkpoint(specs, directory)]
+    if len(specs) > 1:  # a group that fell back to one run at a time checkpoints each run
+        paths += [task_checkpoint([s], directory) for s in specs]
+    return any(p is not None and p.exists() for p in paths)
 
 
 def remove_task_checkpoints(specs: list[RunSpec], directory: str | Path | None) -> None:
@@ -643,10 +665,10 @@ def _run_sweep(
             )
         bar.update(1)
 
-    groups = group_runs(todo, group)
     # Long trainings checkpoint into a folder next to the results file (local runs only: a
     # Ray cluster's nodes need not share a file system), removed as each task's rows land.
     ckpt_dir = None if use_ray else checkpoint_folder(store.path)
+    groups = resumed_first(group_runs(todo, group), ckpt_dir)
     runner = "ray" if use_ray else ("inline" if workers == 1 else "processes")
     threads = 1 if use_ray else worker_threads(workers)
     try:
