@@ -35,7 +35,7 @@ import platform
 import socket
 import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -218,32 +218,30 @@ def resumed_first(groups: list[list[RunSpec]], directory: str | Path | None) -> 
     ones, so an interrupted sweep's cells complete sooner across sessions."""
     if directory is None or not Path(directory).is_dir():
         return groups
-    started = [t for t in groups if _has_checkpoint(t, directory)]
-    if started:
-        logger.info(
-            f"{len(started)} task(s) resume from a checkpoint in {directory}; they go first"
-        )
-    return started + [t for t in groups if not _has_checkpoint(t, directory)]
+    has = [any(_checkpoint_files(t, directory)) for t in groups]
+    if any(has):
+        logger.info(f"{sum(has)} task(s) resume from a checkpoint in {directory}; they go first")
+    return [t for t, h in zip(groups, has, strict=True) if h] + [
+        t for t, h in zip(groups, has, strict=True) if not h
+    ]
 
 
-def _has_checkpoint(specs: list[RunSpec], directory: str | Path) -> bool:
-    paths = [task_checkpoint(specs, directory)]
-    if len(specs) > 1:  # a group that fell back to one run at a time checkpoints each run
-        paths += [task_checkpoint([s], directory) for s in specs]
-    return any(p is not None and p.exists() for p in paths)
-
-
-def remove_task_checkpoints(specs: list[RunSpec], directory: str | Path | None) -> None:
-    """Remove every checkpoint file of a task: its group's and each run's own (a group that
-    fell back to single runs), and ``fit_many``'s per-model parts."""
-    if directory is None or not Path(directory).is_dir():
-        return
+def _checkpoint_files(specs: list[RunSpec], directory: str | Path) -> Iterator[Path]:
+    """Every checkpoint file of a task in ``directory``: its group's and each run's own (a
+    group that fell back to single runs), and ``fit_many``'s per-model parts."""
     tasks = [specs] + ([[s] for s in specs] if len(specs) > 1 else [])
     for t in tasks:
         path = task_checkpoint(t, directory)
         assert path is not None
-        for f in path.parent.glob(path.stem + "*"):
-            f.unlink(missing_ok=True)
+        yield from path.parent.glob(path.stem + "*")
+
+
+def remove_task_checkpoints(specs: list[RunSpec], directory: str | Path | None) -> None:
+    """Remove every checkpoint file of a task (:func:`_checkpoint_files`)."""
+    if directory is None or not Path(directory).is_dir():
+        return
+    for f in list(_checkpoint_files(specs, directory)):
+        f.unlink(missing_ok=True)
 
 
 def _fit_kwargs(learner: Learner[Any, Any], path: Path | None) -> dict[str, Any]:
