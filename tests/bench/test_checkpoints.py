@@ -4,9 +4,12 @@ checkpoints go once the rows land."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
+from ckil.algorithms.checkpoint import checkpoint_elapsed
 from ckil.bench import parse_config, read_rows, run_sweep
 from ckil.bench.config import expand_runs
 from ckil.bench.runner import (
@@ -16,6 +19,7 @@ from ckil.bench.runner import (
     resumed_first,
     task_checkpoint,
 )
+from ckil.errors import FormatError
 
 SWEEP = {
     "name": "checkpoints",
@@ -119,3 +123,50 @@ def test_a_resumed_sweep_finishes_its_checkpointed_task_first(bench_env):
     ]
     assert [r["tau"] for r in rows] == [3, 3, 1, 1]
     assert not folder.exists()
+
+
+def _set_elapsed(path, seconds):
+    """Rewrite the training time a checkpoint's header holds (its tensors unchanged)."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    header = json.loads(meta["ckil"])
+    header["elapsed_s"] = seconds
+    save_file(tensors, str(path), metadata={"ckil": json.dumps(header)})
+
+
+def test_the_most_trained_checkpointed_task_resumes_first(bench_env):
+    """Of two half-trained cells, the one whose checkpoint holds more training time goes
+    first, whatever the plan order; an unreadable checkpoint still goes before new work."""
+    cfg = parse_config({**SWEEP, "taus": [1, 2, 3, 4], "pool": {"expert": "heuristic", "size": 4}})
+    folder = checkpoint_folder(bench_env / "killed.jsonl")
+    groups = group_runs(expand_runs(cfg, []), True)
+    assert [g[0].tau for g in groups] == [1, 2, 3, 4]
+
+    def kill(event):
+        if event.step >= 20:
+            raise Kill()
+
+    folder.mkdir()
+    for g in groups[1:3]:
+        prepared = [_prepare(s, {}, None, None) for s in g]
+        with pytest.raises(Kill):
+            prepared[0].learner.fit_many(
+                [p.trans for p in prepared],
+                [p.learner.config.seed for p in prepared],
+                checkpoint=task_checkpoint(g, folder),
+                checkpoint_every=20,
+                callbacks=[kill],
+            )
+    _set_elapsed(task_checkpoint(groups[1], folder), 5.0)
+    _set_elapsed(task_checkpoint(groups[2], folder), 500.0)
+    assert checkpoint_elapsed(task_checkpoint(groups[2], folder)) == 500.0
+    assert [g[0].tau for g in resumed_first(groups, folder)] == [3, 2, 1, 4]
+
+    task_checkpoint(groups[3], folder).write_bytes(b"not a checkpoint")
+    assert [g[0].tau for g in resumed_first(groups, folder)] == [3, 2, 4, 1]
+    with pytest.raises(FormatError, match="not a ckil checkpoint"):
+        checkpoint_elapsed(task_checkpoint(groups[3], folder))

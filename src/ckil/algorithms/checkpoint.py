@@ -51,7 +51,7 @@ from torch import nn
 
 from ckil.errors import CheckpointError, FormatError, IntegrityError
 
-__all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "Position", "fingerprint"]
+__all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "Position", "checkpoint_elapsed", "fingerprint"]
 
 CHECKPOINT_FORMAT = "ckil-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -292,6 +292,44 @@ class _Decoder:
 
 
 # -------------------------------------------------------------------- the file
+def _header(p: Path, raw: bytes) -> dict[str, Any]:
+    """The ckil header of a checkpoint file from its safetensors header bytes ``raw``;
+    refuses a file that is not a ckil checkpoint of this format version."""
+    try:
+        meta = json.loads(raw).get("__metadata__") or {}
+        header = json.loads(meta["ckil"])
+    except (ValueError, KeyError, TypeError, AttributeError, RecursionError):
+        raise FormatError(f"{p} is not a ckil checkpoint file") from None
+    if not isinstance(header, dict) or header.get("format") != CHECKPOINT_FORMAT:
+        raise FormatError(f"{p} is not a ckil checkpoint file")
+    if header.get("format_version") != CHECKPOINT_VERSION:
+        raise FormatError(
+            f"{p} has checkpoint format version {header.get('format_version')!r}; this ckil "
+            f"reads version {CHECKPOINT_VERSION}"
+        )
+    return header
+
+
+def checkpoint_elapsed(path: str | os.PathLike[str]) -> float:
+    """The training time in seconds that the checkpoint at ``path`` holds, read from its
+    header alone (not its tensors, nor their checksum: :meth:`Checkpoint.load` checks those
+    when the training resumes); raises :class:`FormatError` for a file that is not a ckil
+    checkpoint."""
+    p = Path(path)
+    try:
+        with p.open("rb") as f:
+            n = int.from_bytes(f.read(8), "little")
+            if n > p.stat().st_size - 8:  # not a safetensors file: no header of that length
+                raise FormatError(f"{p} is not a ckil checkpoint file")
+            raw = f.read(n)
+    except OSError:
+        raise FormatError(f"{p} is not a ckil checkpoint file") from None
+    try:
+        return float(_header(p, raw)["elapsed_s"])
+    except (KeyError, TypeError, ValueError):
+        raise FormatError(f"{p}: malformed checkpoint (no elapsed_s)") from None
+
+
 @dataclass
 class Saved:
     """A loaded checkpoint."""
@@ -378,18 +416,10 @@ class Checkpoint:
             raise FormatError(f"{p} is a directory, not a checkpoint file")
         try:
             blob = p.read_bytes()
-            n = int.from_bytes(blob[:8], "little")
-            meta = json.loads(blob[8 : 8 + n]).get("__metadata__") or {}
-            header = json.loads(meta["ckil"])
-        except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError):
+        except OSError:
             raise FormatError(f"{p} is not a ckil checkpoint file") from None
-        if not isinstance(header, dict) or header.get("format") != CHECKPOINT_FORMAT:
-            raise FormatError(f"{p} is not a ckil checkpoint file")
-        if header.get("format_version") != CHECKPOINT_VERSION:
-            raise FormatError(
-                f"{p} has checkpoint format version {header.get('format_version')!r}; this ckil "
-                f"reads version {CHECKPOINT_VERSION}"
-            )
+        n = int.from_bytes(blob[:8], "little")
+        header = _header(p, blob[8 : 8 + n])
         if header.get("algo") != self.algo or header.get("fingerprint") != self.fingerprint:
             raise CheckpointError(
                 f"{p} is the checkpoint of another training (algorithm {header.get('algo')!r}, "

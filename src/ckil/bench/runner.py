@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from ckil.algorithms.base import FitResult, Learner, config_to_dict
+from ckil.algorithms.checkpoint import checkpoint_elapsed
 from ckil.bench.config import (
     RunSpec,
     SweepConfig,
@@ -53,7 +54,7 @@ from ckil.bench.config import (
 )
 from ckil.bench.store import ResultsStore
 from ckil.data.transitions import Transitions
-from ckil.errors import CkilError
+from ckil.errors import CkilError, FormatError
 from ckil.fileio import json_default
 
 __all__ = [
@@ -213,17 +214,39 @@ def task_checkpoint(specs: list[RunSpec], directory: str | Path | None) -> Path 
 
 
 def resumed_first(groups: list[list[RunSpec]], directory: str | Path | None) -> list[list[RunSpec]]:
-    """``groups`` with the tasks that have a checkpoint in ``directory`` first, each part in
-    its own order: a resumed sweep finishes its half-trained tasks before it starts new
-    ones, so an interrupted sweep's cells complete sooner across sessions."""
+    """``groups`` with the tasks that have a checkpoint in ``directory`` first, the most
+    trained first (the training time their checkpoints hold; plan order among equals), then
+    the rest in plan order: a resumed sweep finishes its half-trained tasks, those with the
+    most work in them first, before it starts new ones, so an interrupted sweep's cells
+    complete sooner across sessions. A checkpoint whose header cannot be read counts as no training time
+    (resuming it raises the clear error)."""
     if directory is None or not Path(directory).is_dir():
         return groups
-    has = [any(_checkpoint_files(t, directory)) for t in groups]
-    if any(has):
-        logger.info(f"{sum(has)} task(s) resume from a checkpoint in {directory}; they go first")
-    return [t for t, h in zip(groups, has, strict=True) if h] + [
-        t for t, h in zip(groups, has, strict=True) if not h
+    held = [_held_training_s(t, directory) for t in groups]
+    started = sorted(
+        (i for i, h in enumerate(held) if h is not None), key=lambda i: -(held[i] or 0.0)
+    )
+    if started:
+        logger.info(
+            f"{len(started)} task(s) resume from a checkpoint in {directory}; they go first, "
+            "the most trained first"
+        )
+    return [groups[i] for i in started] + [
+        t for t, h in zip(groups, held, strict=True) if h is None
     ]
+
+
+def _held_training_s(specs: list[RunSpec], directory: str | Path) -> float | None:
+    """The most training time that one of a task's checkpoint files holds, ``None`` when
+    the task has none."""
+    held: float | None = None
+    for f in _checkpoint_files(specs, directory):
+        try:
+            s = checkpoint_elapsed(f)
+        except FormatError:
+            s = 0.0
+        held = s if held is None else max(held, s)
+    return held
 
 
 def _checkpoint_files(specs: list[RunSpec], directory: str | Path) -> Iterator[Path]:
