@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from ckil.algorithms.checkpoint import checkpoint_elapsed
-from ckil.bench import parse_config, read_rows, run_sweep
+from ckil.algorithms.checkpoint import checkpoint_progress
+from ckil.bench import parse_config, plan_sweep, read_rows, run_sweep
 from ckil.bench.config import expand_runs
 from ckil.bench.runner import (
     _prepare,
@@ -163,10 +163,61 @@ def test_the_most_trained_checkpointed_task_resumes_first(bench_env):
             )
     _set_elapsed(task_checkpoint(groups[1], folder), 5.0)
     _set_elapsed(task_checkpoint(groups[2], folder), 500.0)
-    assert checkpoint_elapsed(task_checkpoint(groups[2], folder)) == 500.0
+    assert checkpoint_progress(task_checkpoint(groups[2], folder))[1] == 500.0
     assert [g[0].tau for g in resumed_first(groups, folder)] == [3, 2, 1, 4]
 
     task_checkpoint(groups[3], folder).write_bytes(b"not a checkpoint")
     assert [g[0].tau for g in resumed_first(groups, folder)] == [3, 2, 4, 1]
     with pytest.raises(FormatError, match="not a ckil checkpoint"):
-        checkpoint_elapsed(task_checkpoint(groups[3], folder))
+        checkpoint_progress(task_checkpoint(groups[3], folder))
+
+
+def _tree(root):
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+    }
+
+
+def test_a_dry_run_plans_the_order_the_sweep_trains_in_and_writes_nothing(bench_env):
+    """``plan_sweep`` (``ckil bench --dry-run``): the finished cell is left out, the
+    half-trained one comes first with the update it resumes at, nothing on disk changes,
+    and the real sweep then trains exactly those runs in that order."""
+    cfg = parse_config({**SWEEP, "taus": [1, 2, 3]})
+    run_sweep(cfg, "killed.jsonl", progress=False, only={"tau": ["3"]})
+    folder = checkpoint_folder(bench_env / "killed.jsonl")
+    groups = group_runs(expand_runs(cfg, []), True)
+    prepared = [_prepare(s, {}, None, None) for s in groups[1]]
+
+    def kill(event):
+        if event.step >= 30:
+            raise Kill()
+
+    folder.mkdir()
+    with pytest.raises(Kill):
+        prepared[0].learner.fit_many(
+            [p.trans for p in prepared],
+            [p.learner.config.seed for p in prepared],
+            checkpoint=task_checkpoint(groups[1], folder),
+            checkpoint_every=20,
+            callbacks=[kill],
+        )
+    before = _tree(bench_env)
+    plan = plan_sweep(cfg, "killed.jsonl")
+    assert _tree(bench_env) == before
+    assert (plan["runs_total"], plan["runs_finished"], plan["runs_todo"]) == (6, 2, 4)
+    assert [(t["tau"], t["repeats"]) for t in plan["tasks"]] == [(2, [0, 1]), (1, [0, 1])]
+    ckpt = plan["tasks"][0]["checkpoint"]
+    assert ckpt["step"] == 20 and ckpt["name"] == "train" and ckpt["elapsed_s"] > 0
+    assert ckpt["path"] == str(task_checkpoint(groups[1], checkpoint_folder("killed.jsonl")))
+    assert plan["tasks"][1]["checkpoint"] is None
+    assert [len(t["run_ids"]) for t in plan_sweep(cfg, "killed.jsonl", group=False)["tasks"]] == [
+        1
+    ] * 4
+
+    rows = [
+        r
+        for r in read_rows(run_sweep(cfg, "killed.jsonl", progress=False)["results"])
+        if r["type"] == "run"
+    ][2:]
+    assert [r["run_id"] for r in rows] == [i for t in plan["tasks"] for i in t["run_ids"]]
+    assert plan_sweep(cfg, "killed.jsonl")["tasks"] == []

@@ -180,3 +180,20 @@ def test_only_runs_a_slice_and_the_whole_sweep_resumes_from_it(bench_env, capsys
     assert main([*args, "--only", "label=nope"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("ckil: error: --only label=nope matches no run")
+
+
+def test_bench_dry_run_prints_the_plan_and_writes_nothing(bench_env, capsys):
+    args = ["bench", "--profile", "quick", "--results", "q.jsonl", "--dry-run"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "4 runs selected, 0 already in q.jsonl, 4 to do in" in out
+    assert "dry run: nothing trained or written" in out
+    assert "   1. figure1 CartPole-v1 tau=1 " in out
+    assert list(bench_env.iterdir()) == []
+    assert main([*args, "--json"]) == 0
+    plan = json.loads(capsys.readouterr().out)
+    assert plan["runs_todo"] == 4 == sum(len(t["run_ids"]) for t in plan["tasks"])
+    assert main(["bench", "--profile", "quick", "--results", "q.jsonl", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(args) == 0
+    assert "4 already in q.jsonl, 0 to do in 0 task(s)" in capsys.readouterr().out

@@ -51,7 +51,7 @@ from torch import nn
 
 from ckil.errors import CheckpointError, FormatError, IntegrityError
 
-__all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "Position", "checkpoint_elapsed", "fingerprint"]
+__all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "Position", "checkpoint_progress", "fingerprint"]
 
 CHECKPOINT_FORMAT = "ckil-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -310,11 +310,11 @@ def _header(p: Path, raw: bytes) -> dict[str, Any]:
     return header
 
 
-def checkpoint_elapsed(path: str | os.PathLike[str]) -> float:
-    """The training time in seconds that the checkpoint at ``path`` holds, read from its
-    header alone (not its tensors, nor their checksum: :meth:`Checkpoint.load` checks those
-    when the training resumes); raises :class:`FormatError` for a file that is not a ckil
-    checkpoint."""
+def checkpoint_progress(path: str | os.PathLike[str]) -> tuple[Position, float]:
+    """Where the training saved in the checkpoint at ``path`` stands, and the training time
+    in seconds it holds, read from its header alone (not its tensors, nor their checksum:
+    :meth:`Checkpoint.load` checks those when the training resumes); raises
+    :class:`FormatError` for a file that is not a ckil checkpoint."""
     p = Path(path)
     try:
         with p.open("rb") as f:
@@ -324,10 +324,11 @@ def checkpoint_elapsed(path: str | os.PathLike[str]) -> float:
             raw = f.read(n)
     except OSError:
         raise FormatError(f"{p} is not a ckil checkpoint file") from None
+    header = _header(p, raw)
     try:
-        return float(_header(p, raw)["elapsed_s"])
+        return Position(**header["position"]), float(header["elapsed_s"])
     except (KeyError, TypeError, ValueError):
-        raise FormatError(f"{p}: malformed checkpoint (no elapsed_s)") from None
+        raise FormatError(f"{p}: malformed checkpoint (position, elapsed_s)") from None
 
 
 @dataclass

@@ -11,7 +11,7 @@ from ckil.bench.config import (
     parse_config,
     profile_names,
 )
-from ckil.bench.runner import execute_run, run_sweep
+from ckil.bench.runner import execute_run, plan_sweep, run_sweep
 from ckil.bench.store import ResultsStore, read_rows
 
 __all__ = [
@@ -24,6 +24,7 @@ __all__ = [
     "load_config",
     "load_profile",
     "parse_config",
+    "plan_sweep",
     "profile_names",
     "read_rows",
     "run_sweep",

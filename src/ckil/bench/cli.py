@@ -14,7 +14,7 @@ from ckil.fileio import check_output
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from ckil.bench.config import load_config, load_profile, parse_selection
-    from ckil.bench.runner import run_sweep
+    from ckil.bench.runner import plan_sweep, run_sweep
 
     if args.profile and args.config:
         raise CkilError("give either --profile or --config, not both")
@@ -22,6 +22,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
     cfg = load_config(args.config) if args.config else load_profile(args.profile or "quick")
     results = args.results or f"bench-{cfg.name}.jsonl"
     check_output(results, inputs=[args.config], what="results file")
+    if args.dry_run:
+        return _print_plan(
+            plan_sweep(
+                cfg,
+                results,
+                ray=args.ray or args.ray_address is not None,
+                retry_failed=args.retry_failed,
+                group=not args.no_batch,
+                only=only,
+            ),
+            args.json,
+        )
 
     try:
         res = run_sweep(
@@ -53,6 +65,30 @@ def cmd_bench(args: argparse.Namespace) -> int:
     else:
         print(text)
     return 1 if res["runs_failed"] else 0
+
+
+def _print_plan(plan: dict[str, Any], as_json: bool) -> int:
+    if as_json:
+        print(json.dumps(plan))
+        return 0
+    tasks = plan["tasks"]
+    print(
+        f"sweep {plan['sweep']} ({plan['config_hash']}): {plan['runs_total']} runs selected, "
+        f"{plan['runs_finished']} already in {plan['results']}, {plan['runs_todo']} to do in "
+        f"{len(tasks)} task(s), in this order (dry run: nothing trained or written)"
+    )
+    for i, t in enumerate(tasks, 1):
+        reps = t["repeats"]
+        rep = f"repeat {reps[0]}" if len(reps) == 1 else f"repeats {reps[0]}-{reps[-1]}"
+        if len(reps) > 1 and reps != list(range(reps[0], reps[-1] + 1)):
+            rep = "repeats " + ",".join(map(str, reps))
+        line = f"{i:4d}. {t['experiment']} {t['env_id']} tau={t['tau']} {t['label']}, {rep}"
+        c = t["checkpoint"]
+        if c is not None:
+            at = f"update {c['step']:,}" if "step" in c else "an unreadable checkpoint"
+            line += f": resumes at {at} ({c['elapsed_s'] / 3600:.2f} h of training in {c['path']})"
+        print(line)
+    return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -118,6 +154,12 @@ def add_commands(subparsers: Any, common: Any, formatter: Any) -> None:
             help="expert pool cache (default $CKIL_CACHE_DIR or ~/.cache/ckil)",
         )
         b.add_argument("--retry-failed", action="store_true", help="rerun runs recorded as failed")
+        b.add_argument(
+            "--dry-run",
+            action="store_true",
+            help="print the tasks the sweep would train, in its order, and where each "
+            "half-trained one resumes; train and write nothing",
+        )
         b.add_argument(
             "--no-batch",
             action="store_true",

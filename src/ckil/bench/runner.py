@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from ckil.algorithms.base import FitResult, Learner, config_to_dict
-from ckil.algorithms.checkpoint import checkpoint_elapsed
+from ckil.algorithms.checkpoint import Position, checkpoint_progress
 from ckil.bench.config import (
     RunSpec,
     SweepConfig,
@@ -62,6 +62,7 @@ __all__ = [
     "execute_group",
     "execute_run",
     "group_runs",
+    "plan_sweep",
     "remove_task_checkpoints",
     "resumed_first",
     "run_sweep",
@@ -218,14 +219,13 @@ def resumed_first(groups: list[list[RunSpec]], directory: str | Path | None) -> 
     trained first (the training time their checkpoints hold; plan order among equals), then
     the rest in plan order: a resumed sweep finishes its half-trained tasks, those with the
     most work in them first, before it starts new ones, so an interrupted sweep's cells
-    complete sooner across sessions. A checkpoint whose header cannot be read counts as no training time
-    (resuming it raises the clear error)."""
+    complete sooner across sessions. A checkpoint whose header cannot be read counts as no
+    training time (resuming it raises the clear error)."""
     if directory is None or not Path(directory).is_dir():
         return groups
-    held = [_held_training_s(t, directory) for t in groups]
-    started = sorted(
-        (i for i, h in enumerate(held) if h is not None), key=lambda i: -(held[i] or 0.0)
-    )
+    held = [held_checkpoint(t, directory) for t in groups]
+    held_s = {i: h[2] for i, h in enumerate(held) if h is not None}
+    started = sorted(held_s, key=lambda i: -held_s[i])  # stable: plan order among equals
     if started:
         logger.info(
             f"{len(started)} task(s) resume from a checkpoint in {directory}; they go first, "
@@ -236,17 +236,21 @@ def resumed_first(groups: list[list[RunSpec]], directory: str | Path | None) -> 
     ]
 
 
-def _held_training_s(specs: list[RunSpec], directory: str | Path) -> float | None:
-    """The most training time that one of a task's checkpoint files holds, ``None`` when
-    the task has none."""
-    held: float | None = None
+def held_checkpoint(
+    specs: list[RunSpec], directory: str | Path
+) -> tuple[Path, Position | None, float] | None:
+    """The task's checkpoint file in ``directory`` that holds the most training, with where
+    that training stands and its time in seconds (``None`` and 0 for a file whose header
+    cannot be read); ``None`` when the task has no checkpoint."""
+    best: tuple[Path, Position | None, float] | None = None
     for f in _checkpoint_files(specs, directory):
         try:
-            s = checkpoint_elapsed(f)
+            pos, s = checkpoint_progress(f)
         except FormatError:
-            s = 0.0
-        held = s if held is None else max(held, s)
-    return held
+            pos, s = None, 0.0
+        if best is None or s > best[2]:
+            best = (f, pos, s)
+    return best
 
 
 def _checkpoint_files(specs: list[RunSpec], directory: str | Path) -> Iterator[Path]:
@@ -603,6 +607,86 @@ def run_sweep(
         store.close()
 
 
+def _select(
+    cfg: SweepConfig, store: ResultsStore, only: dict[str, Sequence[str]], retry_failed: bool
+) -> tuple[list[RunSpec], dict[str, Any], list[RunSpec], list[str]]:
+    """The sweep's selected runs, the whole sweep's cells (``plan_cells``, also when a slice
+    runs), the selected runs still to do (unfinished, or failed with ``retry_failed``) and
+    the notices of expanding the config (logged too)."""
+    notices: list[str] = []
+    runs = expand_runs(cfg, notices)
+    for n in notices:
+        logger.info(f"notice: {n}")
+    if not runs:
+        raise CkilError(f"sweep {cfg.name!r} has no runs (no registered algorithm matched)")
+    plan = plan_cells(runs)
+    runs = select_runs(runs, only)
+    if not runs:
+        raise CkilError(f"sweep {cfg.name!r}: no run matches every key of the selection {only}")
+    failed_ids = {r["run_id"] for r in store.rows if r["type"] == "run" and r["status"] == "failed"}
+
+    def pending(rid: str) -> bool:
+        return not store.finished(rid) or (retry_failed and rid in failed_ids)
+
+    return runs, plan, [r for r in runs if pending(r.run_id)], notices
+
+
+def plan_sweep(
+    cfg: SweepConfig,
+    results: str | Path,
+    *,
+    ray: bool = False,
+    retry_failed: bool = False,
+    group: bool = True,
+    only: Mapping[str, Sequence[str]] | None = None,
+) -> dict[str, Any]:
+    """What :func:`run_sweep` with the same arguments would train, in its order, without
+    training, building a pool or writing anything (``ckil bench --dry-run``).
+
+    Returns ``runs_total`` (the selection's runs), ``runs_finished`` (those ``results``
+    already holds), ``runs_todo`` and ``tasks``: one dict per task (the runs trained
+    together) with its ``experiment``, ``env_id``, ``tau``, ``label``, ``repeats`` and
+    ``run_ids``, and ``checkpoint``: ``None``, or the checkpoint it resumes from (``path``,
+    the ``stage``/``name``/``step`` it stands at, ``None`` where its header cannot be read,
+    and the training ``elapsed_s`` it holds); and the config's ``notices``."""
+    store = ResultsStore(results)  # reads the file; takes no lock
+    runs, _, todo, notices = _select(cfg, store, dict(only or {}), retry_failed)
+    ckpt_dir = None if ray else checkpoint_folder(store.path)
+    tasks = []
+    for g in resumed_first(group_runs(todo, group), ckpt_dir):
+        held = held_checkpoint(g, ckpt_dir) if ckpt_dir is not None else None
+        ckpt = None
+        if held is not None:
+            path, pos, elapsed = held
+            ckpt = {
+                "path": str(path),
+                **(dataclasses.asdict(pos) if pos else {}),
+                "elapsed_s": elapsed,
+            }
+        s = g[0]
+        tasks.append(
+            {
+                "experiment": s.experiment,
+                "env_id": s.env_id,
+                "tau": s.tau,
+                "label": s.label,
+                "repeats": [x.repeat for x in g],
+                "run_ids": [x.run_id for x in g],
+                "checkpoint": ckpt,
+            }
+        )
+    return {
+        "sweep": cfg.name,
+        "config_hash": cfg.config_hash,
+        "results": str(store.path),
+        "runs_total": len(runs),
+        "runs_finished": len(runs) - len(todo),
+        "runs_todo": len(todo),
+        "tasks": tasks,
+        "notices": notices,
+    }
+
+
 def _run_sweep(
     cfg: SweepConfig,
     store: ResultsStore,
@@ -624,22 +708,7 @@ def _run_sweep(
         workers = _cores() if use_ray and ray_address is None else 1
     if workers < 1:
         raise CkilError(f"--workers must be >= 1, got {workers}")
-    notices: list[str] = []
-    runs = expand_runs(cfg, notices)
-    for n in notices:
-        logger.info(f"notice: {n}")
-    if not runs:
-        raise CkilError(f"sweep {cfg.name!r} has no runs (no registered algorithm matched)")
-    plan = plan_cells(runs)  # the whole sweep's cells, also when a slice runs
-    runs = select_runs(runs, only)
-    if not runs:
-        raise CkilError(f"sweep {cfg.name!r}: no run matches every key of the selection {only}")
-    failed_ids = {r["run_id"] for r in store.rows if r["type"] == "run" and r["status"] == "failed"}
-
-    def pending(rid: str) -> bool:
-        return not store.finished(rid) or (retry_failed and rid in failed_ids)
-
-    todo = [r for r in runs if pending(r.run_id)]
+    runs, plan, todo, notices = _select(cfg, store, only, retry_failed)
     t_start = time.time()
     logger.info(
         f"sweep {cfg.name} ({cfg.config_hash}): {len(runs)} runs, {len(runs) - len(todo)} already "
