@@ -193,6 +193,19 @@ def test_bench_dry_run_prints_the_plan_and_writes_nothing(bench_env, capsys):
     assert main([*args, "--json"]) == 0
     plan = json.loads(capsys.readouterr().out)
     assert plan["runs_todo"] == 4 == sum(len(t["run_ids"]) for t in plan["tasks"])
+    # A task whose checkpoint cannot be read still goes first, and says so.
+    from ckil.bench.config import load_profile
+    from ckil.bench.runner import checkpoint_folder, group_runs, task_checkpoint
+
+    last = group_runs(expand_runs(load_profile("quick"), []))[-1]
+    garbage = task_checkpoint(last, checkpoint_folder("q.jsonl"))
+    garbage.parent.mkdir()
+    garbage.write_bytes(b"not a checkpoint")
+    assert main(args) == 0
+    first = capsys.readouterr().out.splitlines()[1]
+    assert first.startswith("   1. ") and "resumes at an unreadable checkpoint" in first
+    garbage.unlink()
+    garbage.parent.rmdir()
     assert main(["bench", "--profile", "quick", "--results", "q.jsonl", "--no-progress"]) == 0
     capsys.readouterr()
     assert main(args) == 0

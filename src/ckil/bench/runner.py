@@ -223,7 +223,7 @@ def resumed_first(groups: list[list[RunSpec]], directory: str | Path | None) -> 
     training time (resuming it raises the clear error)."""
     if directory is None or not Path(directory).is_dir():
         return groups
-    held = [held_checkpoint(t, directory) for t in groups]
+    held = [_held_checkpoint(t, directory) for t in groups]
     held_s = {i: h[2] for i, h in enumerate(held) if h is not None}
     started = sorted(held_s, key=lambda i: -held_s[i])  # stable: plan order among equals
     if started:
@@ -236,7 +236,7 @@ def resumed_first(groups: list[list[RunSpec]], directory: str | Path | None) -> 
     ]
 
 
-def held_checkpoint(
+def _held_checkpoint(
     specs: list[RunSpec], directory: str | Path
 ) -> tuple[Path, Position | None, float] | None:
     """The task's checkpoint file in ``directory`` that holds the most training, with where
@@ -654,7 +654,7 @@ def plan_sweep(
     ckpt_dir = None if ray else checkpoint_folder(store.path)
     tasks = []
     for g in resumed_first(group_runs(todo, group), ckpt_dir):
-        held = held_checkpoint(g, ckpt_dir) if ckpt_dir is not None else None
+        held = _held_checkpoint(g, ckpt_dir) if ckpt_dir is not None else None
         ckpt = None
         if held is not None:
             path, pos, elapsed = held
