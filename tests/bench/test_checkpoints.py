@@ -91,6 +91,26 @@ def test_a_killed_task_resumes_from_its_checkpoint(bench_env, monkeypatch, group
         assert resumed[rid]["final_log"] == row["final_log"]
 
 
+def _half_train(group, folder, stop_at):
+    """Train a cell's runs as the sweep would, until a kill after update ``stop_at``, leaving
+    its checkpoint (saved every 20 updates) in ``folder``."""
+
+    def kill(event):
+        if event.step >= stop_at:
+            raise Kill()
+
+    prepared = [_prepare(s, {}, None, None) for s in group]
+    folder.mkdir(exist_ok=True)
+    with pytest.raises(Kill):
+        prepared[0].learner.fit_many(
+            [p.trans for p in prepared],
+            [p.learner.config.seed for p in prepared],
+            checkpoint=task_checkpoint(group, folder),
+            checkpoint_every=20,
+            callbacks=[kill],
+        )
+
+
 def test_a_resumed_sweep_finishes_its_checkpointed_task_first(bench_env):
     """The second cell was half-trained when the sweep died: the rerun trains it before the
     first cell, which it has not started (without the reordering its rows would land last)."""
@@ -98,21 +118,7 @@ def test_a_resumed_sweep_finishes_its_checkpointed_task_first(bench_env):
     folder = checkpoint_folder(bench_env / "killed.jsonl")
     groups = group_runs(expand_runs(cfg, []), True)
     assert [g[0].tau for g in groups] == [1, 3]
-    prepared = [_prepare(s, {}, None, None) for s in groups[1]]
-
-    def kill(event):
-        if event.step >= 30:
-            raise Kill()
-
-    folder.mkdir()
-    with pytest.raises(Kill):
-        prepared[0].learner.fit_many(
-            [p.trans for p in prepared],
-            [p.learner.config.seed for p in prepared],
-            checkpoint=task_checkpoint(groups[1], folder),
-            checkpoint_every=20,
-            callbacks=[kill],
-        )
+    _half_train(groups[1], folder, 30)
     assert [g[0].tau for g in resumed_first(groups, folder)] == [3, 1]
     assert resumed_first(groups, bench_env / "nowhere") == groups
 
@@ -145,22 +151,8 @@ def test_the_most_trained_checkpointed_task_resumes_first(bench_env):
     folder = checkpoint_folder(bench_env / "killed.jsonl")
     groups = group_runs(expand_runs(cfg, []), True)
     assert [g[0].tau for g in groups] == [1, 2, 3, 4]
-
-    def kill(event):
-        if event.step >= 20:
-            raise Kill()
-
-    folder.mkdir()
     for g in groups[1:3]:
-        prepared = [_prepare(s, {}, None, None) for s in g]
-        with pytest.raises(Kill):
-            prepared[0].learner.fit_many(
-                [p.trans for p in prepared],
-                [p.learner.config.seed for p in prepared],
-                checkpoint=task_checkpoint(g, folder),
-                checkpoint_every=20,
-                callbacks=[kill],
-            )
+        _half_train(g, folder, 20)
     _set_elapsed(task_checkpoint(groups[1], folder), 5.0)
     _set_elapsed(task_checkpoint(groups[2], folder), 500.0)
     assert checkpoint_progress(task_checkpoint(groups[2], folder))[1] == 500.0
@@ -186,21 +178,7 @@ def test_a_dry_run_plans_the_order_the_sweep_trains_in_and_writes_nothing(bench_
     run_sweep(cfg, "killed.jsonl", progress=False, only={"tau": ["3"]})
     folder = checkpoint_folder(bench_env / "killed.jsonl")
     groups = group_runs(expand_runs(cfg, []), True)
-    prepared = [_prepare(s, {}, None, None) for s in groups[1]]
-
-    def kill(event):
-        if event.step >= 30:
-            raise Kill()
-
-    folder.mkdir()
-    with pytest.raises(Kill):
-        prepared[0].learner.fit_many(
-            [p.trans for p in prepared],
-            [p.learner.config.seed for p in prepared],
-            checkpoint=task_checkpoint(groups[1], folder),
-            checkpoint_every=20,
-            callbacks=[kill],
-        )
+    _half_train(groups[1], folder, 30)
     before = _tree(bench_env)
     plan = plan_sweep(cfg, "killed.jsonl")
     assert _tree(bench_env) == before
