@@ -221,8 +221,16 @@ def resumed_first(groups: list[list[RunSpec]], directory: str | Path | None) -> 
     most work in them first, before it starts new ones, so an interrupted sweep's cells
     complete sooner across sessions. A checkpoint whose header cannot be read counts as no
     training time (resuming it raises the clear error)."""
+    return [t for t, _ in _resume_order(groups, directory)]
+
+
+def _resume_order(
+    groups: list[list[RunSpec]], directory: str | Path | None
+) -> list[tuple[list[RunSpec], tuple[Path, Position | None, float] | None]]:
+    """:func:`resumed_first`'s order, each task with its :func:`_held_checkpoint` (each
+    checkpoint header read once)."""
     if directory is None or not Path(directory).is_dir():
-        return groups
+        return [(t, None) for t in groups]
     held = [_held_checkpoint(t, directory) for t in groups]
     held_s = {i: h[2] for i, h in enumerate(held) if h is not None}
     started = sorted(held_s, key=lambda i: -held_s[i])  # stable: plan order among equals
@@ -231,8 +239,8 @@ def resumed_first(groups: list[list[RunSpec]], directory: str | Path | None) -> 
             f"{len(started)} task(s) resume from a checkpoint in {directory}; they go first, "
             "the most trained first"
         )
-    return [groups[i] for i in started] + [
-        t for t, h in zip(groups, held, strict=True) if h is None
+    return [(groups[i], held[i]) for i in started] + [
+        (t, h) for t, h in zip(groups, held, strict=True) if h is None
     ]
 
 
@@ -653,8 +661,7 @@ def plan_sweep(
     runs, _, todo, notices = _select(cfg, store, dict(only or {}), retry_failed)
     ckpt_dir = None if ray else checkpoint_folder(store.path)
     tasks = []
-    for g in resumed_first(group_runs(todo, group), ckpt_dir):
-        held = _held_checkpoint(g, ckpt_dir) if ckpt_dir is not None else None
+    for g, held in _resume_order(group_runs(todo, group), ckpt_dir):
         ckpt = None
         if held is not None:
             path, pos, elapsed = held
