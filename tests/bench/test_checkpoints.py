@@ -131,8 +131,8 @@ def test_a_resumed_sweep_finishes_its_checkpointed_task_first(bench_env):
     assert not folder.exists()
 
 
-def _set_elapsed(path, seconds):
-    """Rewrite the training time a checkpoint's header holds (its tensors unchanged)."""
+def _edit_header(path, edit):
+    """Rewrite a checkpoint's header with ``edit(header)`` (its tensors unchanged)."""
     from safetensors import safe_open
     from safetensors.torch import save_file
 
@@ -140,8 +140,13 @@ def _set_elapsed(path, seconds):
         meta = f.metadata()
         tensors = {k: f.get_tensor(k) for k in f.keys()}
     header = json.loads(meta["ckil"])
-    header["elapsed_s"] = seconds
+    edit(header)
     save_file(tensors, str(path), metadata={"ckil": json.dumps(header)})
+
+
+def _set_elapsed(path, seconds):
+    """Rewrite the training time a checkpoint's header holds."""
+    _edit_header(path, lambda h: h.update(elapsed_s=seconds))
 
 
 def test_the_most_trained_checkpointed_task_resumes_first(bench_env):
@@ -186,6 +191,8 @@ def test_a_dry_run_plans_the_order_the_sweep_trains_in_and_writes_nothing(bench_
     assert [(t["tau"], t["repeats"]) for t in plan["tasks"]] == [(2, [0, 1]), (1, [0, 1])]
     ckpt = plan["tasks"][0]["checkpoint"]
     assert ckpt["step"] == 20 and ckpt["name"] == "train" and ckpt["elapsed_s"] > 0
+    assert ckpt["steps"] == 60  # BC's steps in SWEEP: 20 done, 40 to go at the pace so far
+    assert ckpt["remaining_s"] == pytest.approx(ckpt["elapsed_s"] * 2)
     assert ckpt["path"] == str(task_checkpoint(groups[1], checkpoint_folder("killed.jsonl")))
     assert plan["tasks"][1]["checkpoint"] is None
     assert [len(t["run_ids"]) for t in plan_sweep(cfg, "killed.jsonl", group=False)["tasks"]] == [
@@ -199,3 +206,57 @@ def test_a_dry_run_plans_the_order_the_sweep_trains_in_and_writes_nothing(bench_
     ][2:]
     assert [r["run_id"] for r in rows] == [i for t in plan["tasks"] for i in t["run_ids"]]
     assert plan_sweep(cfg, "killed.jsonl")["tasks"] == []
+
+
+def test_the_plan_shows_how_far_a_checkpoint_is_and_old_checkpoints_still_resume(
+    bench_env, monkeypatch, capsys
+):
+    """A checkpoint records its stage's length, so the dry run shows the share done and the
+    training time left. One written before it did (no ``steps``) still resumes, with the
+    numbers of an uninterrupted sweep; the plan then leaves the share and the time out. A
+    malformed position is refused with a one-line error."""
+    from ckil.algorithms import checkpoint as ck
+    from ckil.bench.cli import _print_plan
+
+    cfg = parse_config(SWEEP)
+    clean = _rows(run_sweep(cfg, "clean.jsonl", progress=False)["results"])
+    folder = checkpoint_folder(bench_env / "killed.jsonl")
+    (group,) = group_runs(expand_runs(cfg, []), True)
+    _half_train(group, folder, 30)
+    path = task_checkpoint(group, folder)
+    assert checkpoint_progress(path)[0] == ck.Position(0, "train", 20, 60)
+
+    _print_plan(plan_sweep(cfg, "killed.jsonl"), False)
+    line = capsys.readouterr().out.splitlines()[1]
+    assert "resumes at update 20 of 60 (33 %; " in line
+    assert f"h to go at that pace) from {path.relative_to(bench_env)}" in line
+
+    good = path.read_bytes()
+    _edit_header(path, lambda h: h["position"].update(steps="many"))
+    with pytest.raises(FormatError, match="malformed checkpoint"):
+        checkpoint_progress(path)
+    path.write_bytes(good)
+
+    _edit_header(path, lambda h: h["position"].pop("steps"))  # as ckil wrote it before
+    ckpt = plan_sweep(cfg, "killed.jsonl")["tasks"][0]["checkpoint"]
+    assert (ckpt["step"], ckpt["steps"], ckpt["remaining_s"]) == (20, None, None)
+    _print_plan(plan_sweep(cfg, "killed.jsonl"), False)
+    line = capsys.readouterr().out.splitlines()[1]
+    assert "resumes at update 20 (" in line and "%" not in line and "to go" not in line
+
+    loaded = []
+    real_load = ck.Checkpoint.load
+
+    def spy(self):
+        saved = real_load(self)
+        loaded.append(saved is not None and saved.position)
+        return saved
+
+    monkeypatch.setattr(ck.Checkpoint, "load", spy)
+    resumed = _rows(run_sweep(cfg, "killed.jsonl", progress=False)["results"])
+    assert ck.Position(0, "train", 20, None) in loaded  # it resumed, not restarted
+    assert resumed.keys() == clean.keys()
+    for rid, row in clean.items():
+        assert resumed[rid]["status"] == "ok"
+        np.testing.assert_array_equal(resumed[rid]["eval"]["returns"], row["eval"]["returns"])
+        assert resumed[rid]["final_log"] == row["final_log"]

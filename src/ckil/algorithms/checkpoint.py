@@ -9,7 +9,8 @@ update, so that the result equals an uninterrupted run's (the tests check it bit
 
 What is saved
 -------------
-* the position: stage index and name, the next update, and the training time so far;
+* the position: stage index and name, the next update, the stage's length, and the
+  training time so far;
 * the runs: each run's numpy generator state, its torch generator state and its training
   log (records and info);
 * the learner's state, walked field by field (dataclasses and plain objects): every tensor
@@ -59,11 +60,14 @@ CHECKPOINT_VERSION = 1
 
 @dataclass(frozen=True)
 class Position:
-    """Where a training stands: stage ``stage`` (its name ``name``) has run ``step`` updates."""
+    """Where a training stands: stage ``stage`` (its name ``name``) has run ``step`` of its
+    ``steps`` updates (``steps`` is ``None`` in checkpoints written before ckil recorded it;
+    resuming never reads it, it only says how far along a saved training is)."""
 
     stage: int = 0
     name: str = ""
     step: int = 0
+    steps: int | None = None
 
 
 def fingerprint(algo: str, config: dict[str, Any], seeds: Any, data: Any) -> str:
@@ -326,9 +330,20 @@ def checkpoint_progress(path: str | os.PathLike[str]) -> tuple[Position, float]:
         raise FormatError(f"{p} is not a ckil checkpoint file") from None
     header = _header(p, raw)
     try:
-        return Position(**header["position"]), float(header["elapsed_s"])
+        return _position(header), float(header["elapsed_s"])
     except (KeyError, TypeError, ValueError):
         raise FormatError(f"{p}: malformed checkpoint (position, elapsed_s)") from None
+
+
+def _position(header: dict[str, Any]) -> Position:
+    """The header's position; raises ``TypeError`` for a malformed one."""
+    pos = Position(**header["position"])
+    counts = (pos.stage, pos.step, 0 if pos.steps is None else pos.steps)
+    if not isinstance(pos.name, str) or not all(
+        isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in counts
+    ):
+        raise TypeError("position")
+    return pos
 
 
 @dataclass
@@ -430,7 +445,7 @@ class Checkpoint:
             raise IntegrityError(f"{p}: the tensor bytes do not match the checkpoint's checksum")
         try:
             tensors = load(blob)
-            pos = Position(**header["position"])
+            pos = _position(header)
             elapsed = float(header["elapsed_s"])
             if not isinstance(header["runs"]["logs"], list) or "state" not in header:
                 raise KeyError("runs")

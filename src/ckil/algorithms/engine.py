@@ -566,9 +566,10 @@ def run_stages(
         save = None
         if checkpoint is not None:
 
-            def save(t: int, i: int = i, name: str = stage.name) -> None:
+            def save(t: int, i: int = i, stage: Stage[S] = stage) -> None:
                 assert checkpoint is not None
-                checkpoint.save(Position(i, name, t), state, runs, clock() if clock else 0.0)
+                pos = Position(i, stage.name, t, stage.steps)
+                checkpoint.save(pos, state, runs, clock() if clock else 0.0)
 
         run_stage(
             algo,
@@ -582,6 +583,6 @@ def run_stages(
             save=save,
             save_every=checkpoint.every if checkpoint is not None else 0,
         )
-        last = Position(i, stage.name, stage.steps)
+        last = Position(i, stage.name, stage.steps, stage.steps)
     if checkpoint is not None:
         checkpoint.save(last, state, runs, clock() if clock else 0.0)

@@ -85,10 +85,26 @@ def _print_plan(plan: dict[str, Any], as_json: bool) -> int:
         line = f"{i:4d}. {t['experiment']} {t['env_id']} tau={t['tau']} {t['label']}, {rep}"
         c = t["checkpoint"]
         if c is not None:
-            at = f"update {c['step']:,}" if "step" in c else "an unreadable checkpoint"
-            line += f": resumes at {at} ({c['elapsed_s'] / 3600:.2f} h of training in {c['path']})"
+            line += f": resumes at {_resume_point(c)} from {c['path']}"
         print(line)
     return 0
+
+
+def _resume_point(c: dict[str, Any]) -> str:
+    """'update 413,000 of 495,000 (83 %; 0.99 h trained, about 0.20 h to go at that pace)'."""
+    if "step" not in c:
+        return f"an unreadable checkpoint ({c['elapsed_s'] / 3600:.2f} h trained)"
+    at = f"update {c['step']:,}"
+    if c["steps"]:
+        at += f" of {c['steps']:,}"
+    if c["stage"]:
+        at += f" of stage {c['stage']} ({c['name']})"
+    done = f"{c['elapsed_s'] / 3600:.2f} h trained"
+    if c["steps"]:
+        done = f"{100 * c['step'] / c['steps']:.0f} %; {done}"
+    if c["remaining_s"] is not None:
+        done += f", about {c['remaining_s'] / 3600:.2f} h to go at that pace"
+    return f"{at} ({done})"
 
 
 def cmd_report(args: argparse.Namespace) -> int:

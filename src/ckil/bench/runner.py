@@ -639,6 +639,14 @@ def _select(
     return runs, plan, [r for r in runs if pending(r.run_id)], notices
 
 
+def _remaining_s(pos: Position | None, elapsed_s: float) -> float | None:
+    """The training time a checkpointed task still needs at the pace it has trained so far:
+    known for a first stage whose length the checkpoint records, else ``None``."""
+    if pos is None or pos.stage != 0 or pos.steps is None or pos.step <= 0:
+        return None
+    return elapsed_s / pos.step * max(pos.steps - pos.step, 0)
+
+
 def plan_sweep(
     cfg: SweepConfig,
     results: str | Path,
@@ -654,9 +662,12 @@ def plan_sweep(
     Returns ``runs_total`` (the selection's runs), ``runs_finished`` (those ``results``
     already holds), ``runs_todo`` and ``tasks``: one dict per task (the runs trained
     together) with its ``experiment``, ``env_id``, ``tau``, ``label``, ``repeats`` and
-    ``run_ids``, and ``checkpoint``: ``None``, or the checkpoint it resumes from (``path``,
-    the ``stage``/``name``/``step`` it stands at, ``None`` where its header cannot be read,
-    and the training ``elapsed_s`` it holds); and the config's ``notices``."""
+    ``run_ids``, and ``checkpoint``: ``None``, or the checkpoint it resumes from (``path``;
+    the ``stage``/``name``/``step`` it stands at and the stage's length ``steps``, absent
+    where its header cannot be read, ``steps`` ``None`` in checkpoints written before ckil
+    recorded it;
+    the training ``elapsed_s`` it holds, and ``remaining_s``, the training time its first
+    stage still needs at that pace, ``None`` where unknown); and the config's ``notices``."""
     store = ResultsStore(results)  # reads the file; takes no lock
     runs, _, todo, notices = _select(cfg, store, dict(only or {}), retry_failed)
     ckpt_dir = None if ray else checkpoint_folder(store.path)
@@ -669,6 +680,7 @@ def plan_sweep(
                 "path": str(path),
                 **(dataclasses.asdict(pos) if pos else {}),
                 "elapsed_s": elapsed,
+                "remaining_s": _remaining_s(pos, elapsed),
             }
         s = g[0]
         tasks.append(
