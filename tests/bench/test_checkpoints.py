@@ -228,8 +228,8 @@ def test_the_plan_shows_how_far_a_checkpoint_is_and_old_checkpoints_still_resume
 
     _print_plan(plan_sweep(cfg, "killed.jsonl"), False)
     line = capsys.readouterr().out.splitlines()[1]
-    assert "resumes at update 20 of 60 (33 %; " in line
-    assert f"h to go at that pace) from {path.relative_to(bench_env)}" in line
+    assert "resumes at update 20 of 60 in stage 'train' (33 %; " in line
+    assert f"h to go in the stage at that pace) from {path.relative_to(bench_env)}" in line
 
     good = path.read_bytes()
     _edit_header(path, lambda h: h["position"].update(steps="many"))
@@ -242,7 +242,8 @@ def test_the_plan_shows_how_far_a_checkpoint_is_and_old_checkpoints_still_resume
     assert (ckpt["step"], ckpt["steps"], ckpt["remaining_s"]) == (20, None, None)
     _print_plan(plan_sweep(cfg, "killed.jsonl"), False)
     line = capsys.readouterr().out.splitlines()[1]
-    assert "resumes at update 20 (" in line and "%" not in line and "to go" not in line
+    assert "resumes at update 20 in stage 'train' (" in line
+    assert "%" not in line and "to go" not in line
 
     loaded = []
     real_load = ck.Checkpoint.load

@@ -91,19 +91,19 @@ def _print_plan(plan: dict[str, Any], as_json: bool) -> int:
 
 
 def _resume_point(c: dict[str, Any]) -> str:
-    """'update 413,000 of 495,000 (83 %; 0.99 h trained, about 0.20 h to go at that pace)'."""
+    """'update 413,000 of 495,000 in stage 'train' (83 %; 0.99 h trained, about 0.20 h to go
+    in the stage at that pace)'."""
     if "step" not in c:
         return f"an unreadable checkpoint ({c['elapsed_s'] / 3600:.2f} h trained)"
     at = f"update {c['step']:,}"
     if c["steps"]:
         at += f" of {c['steps']:,}"
-    if c["stage"]:
-        at += f" of stage {c['stage']} ({c['name']})"
+    at += f" in stage {c['name']!r}" + (f" (stage {c['stage'] + 1})" if c["stage"] else "")
     done = f"{c['elapsed_s'] / 3600:.2f} h trained"
     if c["steps"]:
         done = f"{100 * c['step'] / c['steps']:.0f} %; {done}"
     if c["remaining_s"] is not None:
-        done += f", about {c['remaining_s'] / 3600:.2f} h to go at that pace"
+        done += f", about {c['remaining_s'] / 3600:.2f} h to go in the stage at that pace"
     return f"{at} ({done})"
 
 
