@@ -44,8 +44,6 @@ def _rows(path):
 
 @pytest.mark.parametrize("grouped", [True, False])
 def test_a_killed_task_resumes_from_its_checkpoint(bench_env, monkeypatch, grouped):
-    from ckil.algorithms import checkpoint as ck
-
     cfg = parse_config(SWEEP)
     clean = _rows(run_sweep(cfg, "clean.jsonl", progress=False, group=grouped)["results"])
     assert not checkpoint_folder("clean.jsonl").exists()  # removed as the rows landed
@@ -53,37 +51,36 @@ def test_a_killed_task_resumes_from_its_checkpoint(bench_env, monkeypatch, group
     # The state a sweep killed half-way through its first task leaves behind.
     folder = checkpoint_folder(bench_env / "killed.jsonl")
     specs = group_runs(expand_runs(cfg, []), grouped)[0]
-    prepared = [_prepare(s, {}, None, None) for s in specs]
-
-    def kill(event):
-        if event.step >= 30:
-            raise Kill()
-
     path = task_checkpoint(specs, folder)
-    folder.mkdir()
-    with pytest.raises(Kill):
-        learner = prepared[0].learner
-        learner.fit_many(
-            [p.trans for p in prepared],
-            [p.learner.config.seed for p in prepared],
-            checkpoint=path,
-            checkpoint_every=20,
-            callbacks=[kill],
-        )
+    _half_train(specs, folder, 30)
     assert path.exists()
+
+    loaded = _spy_on_loads(monkeypatch)
+    resumed = _rows(run_sweep(cfg, "killed.jsonl", progress=False, group=grouped)["results"])
+    assert 20 in [p.step for p in loaded if p]  # the killed task continued from update 20
+    assert not folder.exists()
+    _assert_same_rows(resumed, clean)
+
+
+def _spy_on_loads(monkeypatch):
+    """The positions of the checkpoints every ``Checkpoint.load`` from now on returns
+    (``None`` where there was none)."""
+    from ckil.algorithms import checkpoint as ck
 
     loaded = []
     real_load = ck.Checkpoint.load
 
     def spy(self):
         saved = real_load(self)
-        loaded.append(saved is not None and saved.position.step)
+        loaded.append(saved and saved.position)
         return saved
 
     monkeypatch.setattr(ck.Checkpoint, "load", spy)
-    resumed = _rows(run_sweep(cfg, "killed.jsonl", progress=False, group=grouped)["results"])
-    assert 20 in loaded  # the killed task continued from update 20
-    assert not folder.exists()
+    return loaded
+
+
+def _assert_same_rows(resumed, clean):
+    """A resumed sweep's rows equal an uninterrupted one's: the same runs, returns and logs."""
     assert resumed.keys() == clean.keys()
     for rid, row in clean.items():
         assert resumed[rid]["status"] == row["status"] == "ok"
@@ -245,19 +242,7 @@ def test_the_plan_shows_how_far_a_checkpoint_is_and_old_checkpoints_still_resume
     assert "resumes at update 20 in stage 'train' (" in line
     assert "%" not in line and "to go" not in line
 
-    loaded = []
-    real_load = ck.Checkpoint.load
-
-    def spy(self):
-        saved = real_load(self)
-        loaded.append(saved is not None and saved.position)
-        return saved
-
-    monkeypatch.setattr(ck.Checkpoint, "load", spy)
+    loaded = _spy_on_loads(monkeypatch)
     resumed = _rows(run_sweep(cfg, "killed.jsonl", progress=False)["results"])
     assert ck.Position(0, "train", 20, None) in loaded  # it resumed, not restarted
-    assert resumed.keys() == clean.keys()
-    for rid, row in clean.items():
-        assert resumed[rid]["status"] == "ok"
-        np.testing.assert_array_equal(resumed[rid]["eval"]["returns"], row["eval"]["returns"])
-        assert resumed[rid]["final_log"] == row["final_log"]
+    _assert_same_rows(resumed, clean)

@@ -95,13 +95,11 @@ def _resume_point(c: dict[str, Any]) -> str:
     in the stage at that pace)'."""
     if "step" not in c:
         return f"an unreadable checkpoint ({c['elapsed_s'] / 3600:.2f} h trained)"
-    at = f"update {c['step']:,}"
+    at, done = f"update {c['step']:,}", f"{c['elapsed_s'] / 3600:.2f} h trained"
     if c["steps"]:
         at += f" of {c['steps']:,}"
-    at += f" in stage {c['name']!r}" + (f" (stage {c['stage'] + 1})" if c["stage"] else "")
-    done = f"{c['elapsed_s'] / 3600:.2f} h trained"
-    if c["steps"]:
         done = f"{100 * c['step'] / c['steps']:.0f} %; {done}"
+    at += f" in stage {c['name']!r}" + (f" (stage {c['stage'] + 1})" if c["stage"] else "")
     if c["remaining_s"] is not None:
         done += f", about {c['remaining_s'] / 3600:.2f} h to go in the stage at that pace"
     return f"{at} ({done})"

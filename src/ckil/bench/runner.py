@@ -665,9 +665,9 @@ def plan_sweep(
     ``run_ids``, and ``checkpoint``: ``None``, or the checkpoint it resumes from (``path``;
     the ``stage``/``name``/``step`` it stands at and the stage's length ``steps``, absent
     where its header cannot be read, ``steps`` ``None`` in checkpoints written before ckil
-    recorded it;
-    the training ``elapsed_s`` it holds, and ``remaining_s``, the training time its first
-    stage still needs at that pace, ``None`` where unknown); and the config's ``notices``."""
+    recorded it; the training ``elapsed_s`` it holds; and ``remaining_s``, the training time
+    its first stage still needs at that pace, ``None`` where unknown); and the config's
+    ``notices``."""
     store = ResultsStore(results)  # reads the file; takes no lock
     runs, _, todo, notices = _select(cfg, store, dict(only or {}), retry_failed)
     ckpt_dir = None if ray else checkpoint_folder(store.path)
