@@ -128,6 +128,44 @@ def test_a_resumed_sweep_finishes_its_checkpointed_task_first(bench_env):
     assert not folder.exists()
 
 
+@pytest.mark.parametrize("grouped", [True, False])
+@pytest.mark.parametrize("damage", ["not a checkpoint", "another training's"])
+def test_a_checkpoint_that_cannot_be_resumed_fails_its_runs_and_is_kept(bench_env, grouped, damage):
+    """A task's checkpoint that is garbage, or another training's, fails that task's runs
+    with a one-line error naming the file; the file stays as it was (nothing the user put
+    there is deleted), the sweep's other tasks train, and once the user removes the file
+    ``--retry-failed`` trains the runs. Grouped, the runs must not quietly fall back to
+    training one by one from the start."""
+    cfg = parse_config(SWEEP)
+    folder = checkpoint_folder(bench_env / "r.jsonl")
+    tasks = group_runs(expand_runs(cfg, []), grouped)
+    bad = task_checkpoint(tasks[-1], folder)
+    if damage == "not a checkpoint":
+        folder.mkdir()
+        bad.write_bytes(b"not a checkpoint")
+    else:  # the other batching's first task: other runs, or other seeds
+        other = group_runs(expand_runs(cfg, []), not grouped)[0]
+        _half_train(other, folder, 30)
+        task_checkpoint(other, folder).rename(bad)
+    kept = bad.read_bytes()
+
+    rows = _rows(run_sweep(cfg, "r.jsonl", progress=False, group=grouped)["results"])
+    refused = {s.run_id for s in tasks[-1]}
+    assert {rid for rid, r in rows.items() if r["status"] == "failed"} == refused
+    assert len(rows) == 2  # the other task (ungrouped: the other repeat) trained
+    kind = "FormatError" if damage == "not a checkpoint" else "CheckpointError"
+    for rid in refused:
+        error = rows[rid]["error"]
+        assert error.startswith(f"{kind}: ") and bad.name in error and "\n" not in error
+    assert bad.read_bytes() == kept
+
+    bad.unlink()
+    retried = run_sweep(cfg, "r.jsonl", progress=False, group=grouped, retry_failed=True)
+    rows = _rows(retried["results"])
+    assert all(rows[rid]["status"] == "ok" for rid in refused)
+    assert not folder.exists()
+
+
 def _edit_header(path, edit):
     """Rewrite a checkpoint's header with ``edit(header)`` (its tensors unchanged)."""
     from safetensors import safe_open

@@ -54,7 +54,7 @@ from ckil.bench.config import (
 )
 from ckil.bench.store import ResultsStore
 from ckil.data.transitions import Transitions
-from ckil.errors import CkilError, FormatError
+from ckil.errors import CheckpointError, CkilError, FormatError
 from ckil.fileio import json_default
 
 __all__ = [
@@ -279,6 +279,33 @@ def remove_task_checkpoints(specs: list[RunSpec], directory: str | Path | None) 
         f.unlink(missing_ok=True)
 
 
+def _refuses_checkpoint(error: str, specs: list[RunSpec], directory: str | Path | None) -> bool:
+    """Whether ``error`` (an exception's message, or a failed row's ``"Type: message"``) is
+    the refusal of one of the task's checkpoint files: not a checkpoint, corrupted, another
+    training's, or not fitting the learner's state. Every such error names the file."""
+    if directory is None or not Path(directory).is_dir():
+        return False
+    return any(str(f) in error for f in _checkpoint_files(specs, directory))
+
+
+def _land(
+    specs: list[RunSpec],
+    results: Sequence[tuple[dict[str, Any], bytes | None]],
+    finish: Callable[[dict[str, Any], bytes | None], None],
+    directory: Path | None,
+) -> None:
+    """Append a task's rows, then remove its checkpoints, unless a run failed because one of
+    them was refused: that file stays for the user to inspect or delete (a rerun with
+    ``--retry-failed`` meets it again), as the failed row's error says."""
+    for row, blob in results:
+        finish(row, blob)
+    if not any(
+        row["status"] != "ok" and _refuses_checkpoint(row.get("error", ""), specs, directory)
+        for row, _ in results
+    ):
+        remove_task_checkpoints(specs, directory)
+
+
 def _fit_kwargs(learner: Learner[Any, Any], path: Path | None) -> dict[str, Any]:
     if path is None or not learner.checkpointable:
         return {}
@@ -325,8 +352,10 @@ def execute_group(
     in one batched model (``Learner.fit_many``), then evaluate each; one row per run, as
     :func:`execute_run` would give, in the order of ``specs``. A run whose training data or
     config fails, or a batched training that raises, falls back to running every run of the
-    group alone, so that each failure is recorded against its own run. ``checkpoints``:
-    the sweep's checkpoint folder (:func:`task_checkpoint`)."""
+    group alone, so that each failure is recorded against its own run. A group checkpoint
+    that cannot be resumed fails every run of the group with the one-line reason instead
+    (alone, the runs would ignore it and retrain from the start, in another batching).
+    ``checkpoints``: the sweep's checkpoint folder (:func:`task_checkpoint`)."""
     if len(specs) == 1:
         return [
             execute_run(
@@ -346,7 +375,15 @@ def execute_group(
             [int(getattr(lrn.config, "seed", 0)) for lrn in learners],
             **_fit_kwargs(learners[0], task_checkpoint(specs, checkpoints)),
         )
-    except (_Ungroupable, *_RUN_ERRORS):
+    except (_Ungroupable, *_RUN_ERRORS) as err:
+        if isinstance(err, (FormatError, CheckpointError)) and _refuses_checkpoint(
+            str(err), specs, checkpoints
+        ):
+            for row in rows:
+                _failed(row, err)
+                row["run_wall_s"] = (time.perf_counter() - t0) / len(specs)
+                row["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            return [(row, None) for row in rows]
         return [
             execute_run(s, pool=pool, cache=cache, save_policy=save_policy, checkpoints=checkpoints)
             for s in specs
@@ -793,11 +830,10 @@ def _run_sweep(
             try:
                 for specs in groups:
                     pool = pools[stable_hash([specs[0].env_id, specs[0].pool])]
-                    for row, blob in execute_group(
+                    results = execute_group(
                         specs, pool=pool, save_policy=cfg.save_policies, checkpoints=ckpt_dir
-                    ):
-                        finish(row, blob)
-                    remove_task_checkpoints(specs, ckpt_dir)
+                    )
+                    _land(specs, results, finish, ckpt_dir)
             finally:
                 torch.set_num_threads(old)
         else:
@@ -880,9 +916,7 @@ def _run_processes(
             done, _ = wait(futs, return_when=FIRST_COMPLETED)
             for f in done:
                 specs = futs.pop(f)
-                for row, blob in f.result():
-                    finish(row, blob)
-                remove_task_checkpoints(specs, checkpoints)
+                _land(specs, f.result(), finish, checkpoints)
     except BaseException:
         # Ctrl-C (or any error): stop now. Without the terminate, the interpreter's exit
         # would wait for every worker to finish its task (hours for a long one); the
