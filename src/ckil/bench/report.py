@@ -625,6 +625,8 @@ def _headline_section(ctx: ReportContext) -> list[str]:
         "## Headline: ours beside the paper at τ = 1 and 3",
         "",
         "Ours: mean over repeats of each run's mean evaluation return, ± std over repeats. "
+        "Every std in this report is the population std (numpy's default, ddof = 0): with "
+        "3 repeats it is 0.82× the sample std, with 10 it is 0.95×. "
         "Paper: read off its Figure 1 by eye (±10 CartPole and LunarLander, ±5 Acrobot).",
         "",
         "| environment | experiment | algorithm | τ | ours | paper | ours − paper |",
