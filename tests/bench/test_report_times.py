@@ -69,3 +69,93 @@ def test_source_hash_is_stable_and_follows_the_source(tmp_path, monkeypatch):
         assert runner.source_hash() != h
     finally:
         runner.source_hash.cache_clear()
+
+
+def _cell_row(tau: int, train_s: float, at: str, n: int = 500, steps: int = 1000, **kw) -> dict:
+    row = {
+        "experiment": "figure1",
+        "env_id": "CartPole-v1",
+        "variant": "normal",
+        "tau": tau,
+        "label": "valuedice",
+        "status": "ok",
+        "train_wall_s": train_s,
+        "n_transitions": n,
+        "algo_config": {"steps": steps},
+        "finished_at": at,
+    }
+    row.update(kw)
+    return row
+
+
+def test_longest_cells_sum_training_over_a_cells_runs_and_keep_only_long_ones():
+    from ckil.bench.report import LONG_CELL_S, _longest_cells
+
+    half = LONG_CELL_S / 2
+    rows = [
+        # tau=3: two runs whose shares sum to exactly the threshold -> listed; it landed last.
+        _cell_row(3, half, "2026-12-13T12:00:00+0000", n=1400),
+        _cell_row(3, half, "2026-12-13T12:00:01+0000", n=1600),
+        # tau=1: one long run, landed first.
+        _cell_row(1, 3000.0, "2026-12-13T11:00:00+0000", steps=2000),
+        # tau=7: just short of the threshold -> left out.
+        _cell_row(7, LONG_CELL_S - 1.0, "2026-12-13T10:00:00+0000"),
+        # a failed row does not count towards its cell.
+        _cell_row(7, 10.0, "2026-12-13T10:00:00+0000", status="failed"),
+    ]
+    table = [ln for ln in _longest_cells(rows) if ln.startswith("| 2026")]
+    assert table == [
+        "| 2026-12-13T11:00:00+0000 | figure1 | CartPole-v1 | 1 | valuedice | 1 | 500 | 2,000 "
+        "| 3000 | 1500.0 |",
+        "| 2026-12-13T12:00:01+0000 | figure1 | CartPole-v1 | 3 | valuedice | 2 | 1,400–1,600 "
+        f"| 1,000 | {LONG_CELL_S:.0f} | {LONG_CELL_S:.1f} |",
+    ]
+    assert _longest_cells(rows[3:]) == []
+
+
+def test_longest_cells_say_so_when_a_cells_runs_had_different_budgets():
+    from ckil.bench.report import _longest_cells
+
+    rows = [
+        _cell_row(1, 1000.0, "2026-12-13T11:00:00+0000", steps=1000),
+        _cell_row(1, 1000.0, "2026-12-13T11:00:01+0000", steps=2000, variant="start_shift"),
+        _cell_row(1, 1000.0, "2026-12-13T11:00:02+0000", steps=3000, variant="start_shift"),
+    ]
+    table = [ln for ln in _longest_cells(rows) if ln.startswith("| 2026")]
+    # The normal cell (1000 s) is short; the start_shift one mixes budgets: no per-update cost.
+    assert table == [
+        "| 2026-12-13T11:00:02+0000 | figure1 | CartPole-v1 (start_shift) | 1 | valuedice | 2 "
+        "| 500 | - | 2000 | - |"
+    ]
+
+
+def test_sweep_log_lists_every_invocation_in_start_order_with_its_filters():
+    from ckil.bench.report import _sweep_log
+
+    sweeps = [
+        {
+            "started": "2026-12-14T19:18:00+0000",
+            "wall_s": 8535.4,
+            "runner": "processes",
+            "workers": 2,
+            "runs_done": 20,
+            "interrupted": True,
+            "only": {"experiment": ["figure1"], "algorithm": ["valuedice"], "tau": ["1", "3"]},
+        },
+        {
+            "started": "2026-12-13T10:00:00+0000",
+            "wall_s": 12.0,
+            "runner": "inline",
+            "workers": 1,
+            "runs_done": 3,
+            "interrupted": False,
+            "only": None,
+        },
+    ]
+    table = [ln for ln in _sweep_log(sweeps) if ln.startswith("| 2026")]
+    assert table == [
+        "| 2026-12-13T10:00:00+0000 | 12 | inline × 1 | 3 | no | - |",
+        "| 2026-12-14T19:18:00+0000 | 8535 | processes × 2 | 20 | yes "
+        "| algorithm=valuedice experiment=figure1 tau=1,3 |",
+    ]
+    assert _sweep_log([]) == []

@@ -941,6 +941,8 @@ def _protocol(
         )
     lines.append("")
     lines += _experiment_times(latest)
+    lines += _longest_cells(latest)
+    lines += _sweep_log(sweeps)
     return lines
 
 
@@ -998,6 +1000,95 @@ def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
         total, ev = cost(rs)
         lines.append(
             f"| {algo} | {len(rs)} | {total:.0f} | {(total - ev) / len(rs):.1f} | {ev / len(rs):.1f} |"
+        )
+    lines.append("")
+    return lines
+
+
+LONG_CELL_S = 1800.0
+"""A cell whose runs trained this many worker seconds or more, summed, gets a row in the
+report's table of the longest cells."""
+
+
+def _longest_cells(latest: list[dict[str, Any]]) -> list[str]:
+    """The cells (experiment, environment, variant, τ, label) whose training took at least
+    :data:`LONG_CELL_S` worker seconds, in the order their last rows landed: their size,
+    their budget and their cost per update. A batched run records its share of the batch's
+    training, and a run resumed from a checkpoint the training of every session, so the sum
+    over a cell's runs is what training the cell cost. Divided by the updates of one run, it
+    is the cell's cost per update: one batched update of all its runs."""
+    cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
+    for r in latest:
+        if r.get("status") == "ok" and "train_wall_s" in r:
+            key = (r["experiment"], r["env_id"], r["variant"], r["tau"], r["label"])
+            cells[key].append(r)
+    long = [
+        (key, rs)
+        for key, rs in cells.items()
+        if sum(float(r["train_wall_s"]) for r in rs) >= LONG_CELL_S
+    ]
+    if not long:
+        return []
+    long.sort(key=lambda kr: max(r.get("finished_at", "") for r in kr[1]))
+    lines = [
+        "### The longest cells",
+        "",
+        f"Every cell whose runs trained for {LONG_CELL_S:.0f} worker seconds or more in all, in "
+        "the order their last rows landed. Training is summed over the cell's runs: a batched "
+        "run records its share of the batch, and a run resumed from a checkpoint the training "
+        "of every session it took. Per update is that sum over one run's updates, the cost of "
+        "one update of the cell's runs together.",
+        "",
+        "| last row | experiment | environment | τ | algorithm | runs | transitions | updates "
+        "| training (s) | per update (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (exp, env, variant, tau, label), rs in long:
+        train = sum(float(r["train_wall_s"]) for r in rs)
+        sizes = sorted(int(r["n_transitions"]) for r in rs if "n_transitions" in r)
+        size = (
+            "-"
+            if not sizes
+            else f"{sizes[0]:,}"
+            if sizes[0] == sizes[-1]
+            else f"{sizes[0]:,}–{sizes[-1]:,}"
+        )
+        steps = {(r.get("algo_config") or {}).get("steps") for r in rs}
+        n_steps = steps.pop() if len(steps) == 1 else None
+        per = f"{1000 * train / n_steps:.1f}" if isinstance(n_steps, int) and n_steps > 0 else "-"
+        env_col = env if variant == "normal" else f"{env} ({variant})"
+        lines.append(
+            f"| {max(r.get('finished_at', '-') for r in rs)} | {exp} | {env_col} | {tau} | {label} "
+            f"| {len(rs)} | {size} | {f'{n_steps:,}' if isinstance(n_steps, int) else '-'} "
+            f"| {train:.0f} | {per} |"
+        )
+    lines.append("")
+    return lines
+
+
+def _sweep_log(sweeps: list[dict[str, Any]]) -> list[str]:
+    """Every invocation of the sweep, as its ``sweep`` row recorded it: when it started,
+    how long it ran, on what, what it finished, whether it was interrupted, and the
+    ``--only`` filters it ran with."""
+    if not sweeps:
+        return []
+    lines = [
+        "### Sweep invocations",
+        "",
+        "One row per `ckil bench` invocation on this results file, from its `sweep` row. Runs "
+        "are those it finished; an interrupted invocation's unfinished tasks resumed in a later "
+        "one (from their checkpoints where they had them).",
+        "",
+        "| started | wall (s) | runner | runs finished | interrupted | `--only` |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s in sorted(sweeps, key=lambda s: s.get("started", "")):
+        only = s.get("only") or {}
+        filters = " ".join(f"{k}={','.join(map(str, v))}" for k, v in sorted(only.items())) or "-"
+        lines.append(
+            f"| {s.get('started', '-')} | {float(s.get('wall_s', 0.0)):.0f} "
+            f"| {s.get('runner', '?')} × {s.get('workers', '?')} | {s.get('runs_done', '-')} "
+            f"| {'yes' if s.get('interrupted') else 'no'} | {filters} |"
         )
     lines.append("")
     return lines
