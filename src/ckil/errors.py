@@ -15,6 +15,12 @@ class FormatError(CkilError, ValueError):
     """A file is not in the expected format or has an unsupported format version."""
 
 
+class NotResultsFileError(FormatError):
+    """A file given as a results file is some other file: its first row is not a ckil
+    results row, so ckil neither reads nor modifies it. Readers that accept another format
+    too (the CKIL study's rows) catch this class, never the message's text."""
+
+
 class ConfigError(CkilError, ValueError):
     """A configuration value is invalid (unknown key, wrong type, out of range)."""
 

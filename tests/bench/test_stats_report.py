@@ -272,6 +272,25 @@ def test_study_rows_are_read_and_paired(tmp_path):
         sr.load_result_rows(path)
 
 
+def test_only_a_file_that_is_not_a_results_file_is_read_as_study_rows(tmp_path):
+    from ckil.bench.store import read_rows
+    from ckil.errors import FormatError, NotResultsFileError
+
+    other = tmp_path / "other.jsonl"
+    other.write_text('{"env": "x"}\n')
+    with pytest.raises(NotResultsFileError):
+        read_rows(other)
+    # A results file's other format errors are not taken for the study format, even where
+    # the message happens to hold the words of the "not a results file" one: here the
+    # directory's name. (Matching the message's text read the directory as study rows, and
+    # a raw IsADirectoryError came out of the read.)
+    folder = tmp_path / "not a ckil results file"
+    folder.mkdir()
+    with pytest.raises(FormatError, match="is a directory") as info:
+        sr.load_result_rows(folder)
+    assert not isinstance(info.value, NotResultsFileError)
+
+
 def test_start_shift_group_is_drawn_beside_the_papers_table2(tmp_path):
     env = "LunarLander-v3"
     rows = [ref(env, *paper.LEVELS[env], variant="start_shift")]

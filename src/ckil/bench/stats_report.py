@@ -52,7 +52,7 @@ from ckil.bench import paper
 from ckil.bench import stats as st
 from ckil.bench.config import derive_seed
 from ckil.bench.store import read_rows
-from ckil.errors import FormatError
+from ckil.errors import FormatError, NotResultsFileError
 from ckil.fileio import save_figure
 from ckil.plotting import pyplot, save_and_close
 
@@ -107,10 +107,8 @@ def load_result_rows(path: str | Path) -> list[dict[str, Any]]:
     of the older ``benchmarks/ckil_study.py`` format, converted to run rows."""
     try:
         return read_rows(path)
-    except FormatError as e:
-        if "not a ckil results" not in str(e):  # "... results file" (or row, before)
-            raise
-    return _study_rows(Path(path))
+    except NotResultsFileError:
+        return _study_rows(Path(path))
 
 
 def _study_rows(path: Path) -> list[dict[str, Any]]:

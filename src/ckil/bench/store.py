@@ -44,7 +44,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ckil.errors import FormatError, LockError, OutputError
+from ckil.errors import FormatError, LockError, NotResultsFileError, OutputError
 from ckil.fileio import atomic_write_bytes, atomic_write_text, fsync_dir, json_default
 
 __all__ = ["FORMAT_NAME", "SCHEMA_VERSION", "ResultsStore", "read_rows", "scan_results"]
@@ -159,7 +159,7 @@ def scan_results(path: str | Path) -> _Scan:
                 scan.partial_tail = raw
                 break
             if first_content:
-                raise FormatError(
+                raise NotResultsFileError(
                     f"{path} is not a ckil results file (line {n} {problem}); "
                     "ckil will not read or modify it"
                 )
