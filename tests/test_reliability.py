@@ -531,3 +531,15 @@ def test_evaluation_workers_exit_when_the_parent_is_killed():
                 os.kill(w, signal.SIGKILL)
         if proc.poll() is None:
             proc.kill()
+
+
+def test_one_line_of_an_error_names_its_type_when_it_has_no_message():
+    from ckil.errors import described, first_line
+
+    err = ValueError("bad value\n  deep detail from numpy\n")
+    assert first_line(err) == "bad value"
+    assert described(err) == "ValueError: bad value"
+    for empty in (KeyError(), RuntimeError(""), OSError("  \n")):
+        assert first_line(empty) == type(empty).__name__
+        assert described(empty) == type(empty).__name__
+    assert first_line(KeyError("steps")) == "'steps'"

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from ckil.console import configure_logging, emit, subcommand, text_table
-from ckil.errors import CkilError, ConfigError
+from ckil.errors import CkilError, ConfigError, first_line
 from ckil.fileio import atomic_write_text, check_output, json_default
 
 EXIT_USAGE = 2
@@ -270,7 +270,7 @@ def _read_json_options(path: str) -> dict[str, Any]:
     try:
         raw = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
-        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        msg = first_line(err)
         raise ConfigError(f"{p}: not a JSON file of options ({msg})") from None
     if not isinstance(raw, dict):
         raise ConfigError(
@@ -581,7 +581,7 @@ def _main(argv: list[str]) -> int:
         configure_logging(quiet=bool(getattr(args, "json", False)))
         return int(args.func(args))
     except (CkilError, FileNotFoundError, json.JSONDecodeError) as err:
-        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        msg = first_line(err)
         print(f"ckil: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as err:  # the file system refused (permissions, a full disk, ...)

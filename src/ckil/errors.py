@@ -45,3 +45,17 @@ class LockError(CkilError, RuntimeError):
 class CheckpointError(CkilError, ValueError):
     """A training checkpoint belongs to another training (other data, config or seeds), does
     not fit the state being resumed, or the learner cannot be checkpointed."""
+
+
+def first_line(err: BaseException) -> str:
+    """The first line of an error's message, or its type's name when it has none: what a
+    one-line error built from a library's exception quotes."""
+    text = str(err)
+    return text.splitlines()[0] if text.strip() else type(err).__name__
+
+
+def described(err: BaseException) -> str:
+    """``"Type: first line"`` of an error, or ``"Type"`` when its message is empty."""
+    text = str(err)
+    name = type(err).__name__
+    return f"{name}: {text.splitlines()[0]}" if text.strip() else name

@@ -44,7 +44,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ckil.errors import FormatError, IntegrityError
+from ckil.errors import FormatError, IntegrityError, described, first_line
 
 POLICY_FORMAT = "ckil-policy"
 POLICY_FORMAT_VERSION = 2
@@ -412,10 +412,7 @@ def _inspect(path: Path) -> tuple[dict[str, str], dict[str, tuple[tuple[int, ...
                 sl = f.get_slice(k)
                 shapes[k] = (tuple(int(n) for n in sl.get_shape()), str(sl.get_dtype()))
     except Exception as err:  # safetensors raises its own error types for any bad file
-        msg = str(err).splitlines()[0] if str(err) else ""
-        raise FormatError(
-            f"{path} is not a ckil policy file ({type(err).__name__}: {msg})"
-        ) from None
+        raise FormatError(f"{path} is not a ckil policy file ({described(err)})") from None
     return meta, shapes
 
 
@@ -603,7 +600,7 @@ def load_policy(path: str | os.PathLike[str]) -> Any:
         )
     except (KeyError, TypeError, ValueError, RuntimeError) as err:
         # A header field of the wrong type the checks above do not know about.
-        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        msg = first_line(err)
         raise FormatError(f"{path}: malformed {spec.get('kind')} policy ({msg})") from None
     pol.ckil_version = header.get("ckil_version")
     return pol

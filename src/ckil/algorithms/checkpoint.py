@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ckil.errors import CheckpointError, FormatError, IntegrityError
+from ckil.errors import CheckpointError, FormatError, IntegrityError, first_line
 
 __all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "Position", "checkpoint_progress", "fingerprint"]
 
@@ -240,7 +240,7 @@ class _Decoder:
             try:
                 cur.load_state_dict(self.plain(enc["opt" if "opt" in enc else "m"], where))
             except (RuntimeError, ValueError, KeyError, TypeError) as err:
-                msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+                msg = first_line(err)
                 raise self.fail(
                     where, f"a {kind.__name__} state that does not load: {msg}"
                 ) from None

@@ -54,7 +54,7 @@ from ckil.bench.config import (
 )
 from ckil.bench.store import ResultsStore
 from ckil.data.transitions import Transitions
-from ckil.errors import CheckpointError, CkilError, FormatError
+from ckil.errors import CheckpointError, CkilError, FormatError, described
 from ckil.fileio import json_default
 
 __all__ = [
@@ -187,9 +187,8 @@ def _run_row(spec: RunSpec) -> dict[str, Any]:
 
 
 def _failed(row: dict[str, Any], err: BaseException) -> None:
-    msg = str(err).splitlines()[0] if str(err) else ""
     row["status"] = "failed"
-    row["error"] = f"{type(err).__name__}: {msg}"
+    row["error"] = described(err)
 
 
 _RUN_ERRORS = (CkilError, ValueError, RuntimeError, FloatingPointError)

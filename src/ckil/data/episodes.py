@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ckil.errors import DataError
+from ckil.errors import DataError, first_line
 
 __all__ = ["MAX_ACTIONS", "Dataset", "Episode", "from_arrays"]
 
@@ -39,7 +39,7 @@ def _array(name: str, x: Any, dtype: Any = None) -> np.ndarray:
     try:
         return np.asarray(x) if dtype is None else np.asarray(x, dtype=dtype)
     except (ValueError, TypeError, OverflowError) as err:
-        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        msg = first_line(err)
         raise DataError(f"{name} cannot be read as an array ({msg})") from None
 
 

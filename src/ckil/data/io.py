@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from ckil.data.episodes import MAX_ACTIONS, Dataset, Episode
-from ckil.errors import DataError, FormatError
+from ckil.errors import DataError, FormatError, first_line
 from ckil.fileio import atomic_write
 
 FORMAT_NAME = "ckil-dataset"
@@ -155,7 +155,7 @@ def _read_arrays(path: Path) -> dict[str, np.ndarray]:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
     except _READ_ERRORS as err:
-        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        msg = first_line(err)
         raise FormatError(f"{path}: cannot read the archive ({msg})") from None
 
 

@@ -44,7 +44,7 @@ from typing import Any
 
 from ckil.data.episodes import Dataset
 from ckil.envs.registry import resolve_env_id
-from ckil.errors import CkilError
+from ckil.errors import CkilError, first_line
 
 __all__ = [
     "POOL_ENVS",
@@ -172,7 +172,7 @@ def _load_cached(path: Path, spec: dict[str, Any]) -> tuple[Dataset | None, str]
     try:
         ds = load_dataset(path)
     except (CkilError, OSError) as err:
-        return None, f"it does not load ({str(err).splitlines()[0] if str(err) else err})"
+        return None, f"it does not load ({first_line(err)})"
     stored = ds.metadata.get("pool_spec")
     if stored != spec:
         if isinstance(stored, dict) and stored.get("env_id") != spec["env_id"]:
