@@ -56,6 +56,5 @@ def first_line(err: BaseException) -> str:
 
 def described(err: BaseException) -> str:
     """``"Type: first line"`` of an error, or ``"Type"`` when its message is empty."""
-    text = str(err)
     name = type(err).__name__
-    return f"{name}: {text.splitlines()[0]}" if text.strip() else name
+    return f"{name}: {first_line(err)}" if str(err).strip() else name

@@ -1022,11 +1022,8 @@ def _longest_cells(latest: list[dict[str, Any]]) -> list[str]:
         if r.get("status") == "ok" and "train_wall_s" in r:
             key = (r["experiment"], r["env_id"], r["variant"], r["tau"], r["label"])
             cells[key].append(r)
-    long = [
-        (key, rs)
-        for key, rs in cells.items()
-        if sum(float(r["train_wall_s"]) for r in rs) >= LONG_CELL_S
-    ]
+    trained = {key: sum(float(r["train_wall_s"]) for r in rs) for key, rs in cells.items()}
+    long = [(key, rs) for key, rs in cells.items() if trained[key] >= LONG_CELL_S]
     if not long:
         return []
     long.sort(key=lambda kr: max(r.get("finished_at", "") for r in kr[1]))
@@ -1043,8 +1040,9 @@ def _longest_cells(latest: list[dict[str, Any]]) -> list[str]:
         "| training (s) | per update (ms) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for (exp, env, variant, tau, label), rs in long:
-        train = sum(float(r["train_wall_s"]) for r in rs)
+    for key, rs in long:
+        exp, env, variant, tau, label = key
+        train = trained[key]
         sizes = sorted(int(r["n_transitions"]) for r in rs if "n_transitions" in r)
         size = (
             "-"
