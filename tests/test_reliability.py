@@ -543,3 +543,6 @@ def test_one_line_of_an_error_names_its_type_when_it_has_no_message():
         assert first_line(empty) == type(empty).__name__
         assert described(empty) == type(empty).__name__
     assert first_line(KeyError("steps")) == "'steps'"
+    opens_blank = RuntimeError("\n\n  shape mismatch: 3 vs 4  \nTraceback detail")
+    assert first_line(opens_blank) == "shape mismatch: 3 vs 4"
+    assert described(opens_blank) == "RuntimeError: shape mismatch: 3 vs 4"

@@ -48,10 +48,13 @@ class CheckpointError(CkilError, ValueError):
 
 
 def first_line(err: BaseException) -> str:
-    """The first line of an error's message, or its type's name when it has none: what a
-    one-line error built from a library's exception quotes."""
-    text = str(err)
-    return text.splitlines()[0] if text.strip() else type(err).__name__
+    """The first non-blank line of an error's message, stripped, or its type's name when it
+    has none: what a one-line error built from a library's exception quotes (a message that
+    opens with a newline, as some of numpy's and torch's do, still gives its text)."""
+    for line in str(err).splitlines():
+        if line.strip():
+            return line.strip()
+    return type(err).__name__
 
 
 def described(err: BaseException) -> str:
