@@ -159,3 +159,26 @@ def test_sweep_log_lists_every_invocation_in_start_order_with_its_filters():
         "| algorithm=valuedice experiment=figure1 tau=1,3 |",
     ]
     assert _sweep_log([]) == []
+
+
+def test_a_resumed_run_is_charged_its_training_in_every_invocation():
+    from ckil.bench.report import run_cost
+
+    # Trained in one invocation: run_wall_s covers training, evaluation and bookkeeping.
+    assert run_cost({"run_wall_s": 12.0, "train_wall_s": 8.0, "eval_wall_s": 3.0}) == 12.0
+    # Resumed: 2 s of training in the finishing invocation, 100 s recorded by its checkpoint.
+    resumed = {"run_wall_s": 5.0, "train_wall_s": 102.0, "eval_wall_s": 3.0}
+    assert run_cost(resumed) == 105.0
+    assert run_cost({"run_wall_s": 4.0}) == 4.0  # rows without train_wall_s
+    rows = [
+        {**_row("figure1", 5.0, 3.0, "2026-12-13T10:00:05+0000", algo="valuedice"), **resumed},
+        _row("figure1", 12.0, 3.0, "2026-12-13T10:00:06+0000", algo="bc"),
+    ]
+    lines = _experiment_times(rows)
+    split = lines.index("### Wall time per algorithm")
+    exp = [ln for ln in lines[:split] if ln.startswith("| figure1")]
+    assert exp == [
+        "| figure1 | 2 | 117 | 6 | 58.5 | 2026-12-13T10:00:05+0000 | 2026-12-13T10:00:06+0000 |"
+    ]
+    algo = [ln for ln in lines[split:] if ln.startswith("| valuedice")]
+    assert algo == ["| valuedice | 1 | 105 | 102.0 | 3.0 |"]

@@ -946,11 +946,31 @@ def _protocol(
     return lines
 
 
+def run_cost(row: dict[str, Any]) -> float:
+    """A finished run's cost in worker seconds.
+
+    ``run_wall_s`` is measured in the invocation that finished the run: its share of the
+    batch's training there, its evaluation and its bookkeeping. ``train_wall_s`` is the
+    training over every invocation, since a resumed fit adds the time its checkpoint
+    recorded. For a run trained in one invocation the first is the larger (it includes the
+    rest); for a resumed one the second is, by the earlier invocations' training. So the
+    cost is the larger of ``run_wall_s`` and ``train_wall_s + eval_wall_s``. Training done
+    after a task's last checkpoint and lost with an interrupted invocation is counted
+    nowhere (at most ``checkpoint_every`` updates per interruption).
+    """
+    run = float(row["run_wall_s"])
+    train = row.get("train_wall_s")
+    if train is None:
+        return run
+    return max(run, float(train) + float(row.get("eval_wall_s", 0.0)))
+
+
 def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
     """Per experiment: what its runs cost in worker seconds (a batched run is charged its
-    share of the batch's training plus its own evaluation), and when its rows landed; then
-    the same cost per algorithm, training and evaluation apart, which is what an estimate
-    of the rest of a sweep multiplies."""
+    share of the batch's training plus its own evaluation; a run that resumed a checkpoint
+    is charged its training over every invocation, see :func:`run_cost`), and when its rows
+    landed; then the same cost per algorithm, training and evaluation apart, which is what
+    an estimate of the rest of a sweep multiplies."""
     timed = [r for r in latest if "run_wall_s" in r]
     if not timed:
         return []
@@ -964,7 +984,9 @@ def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
         "",
         "Worker seconds summed over the runs (one worker process runs one task at a time, so "
         "with W workers the elapsed time is about the total divided by W); the evaluation part "
-        "is included in the total. First and last are the times the experiment's first and last "
+        "is included in the total. A run that resumed a checkpoint is charged its training in "
+        "every invocation that trained it (as far as its last checkpoint recorded), not only in "
+        "the one that finished it. First and last are the times the experiment's first and last "
         "rows landed.",
         "",
         "| experiment | runs | total (s) | evaluation (s) | per run (s) | first row | last row |",
@@ -973,7 +995,7 @@ def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
 
     def cost(rs: list[dict[str, Any]]) -> tuple[float, float]:
         """Worker seconds of these runs in all, and of their evaluation."""
-        total = sum(float(r["run_wall_s"]) for r in rs)
+        total = sum(run_cost(r) for r in rs)
         return total, sum(float(r.get("eval_wall_s", 0.0)) for r in rs)
 
     for exp in sorted(by_exp, key=lambda e: min(r.get("finished_at", "") for r in by_exp[e])):
