@@ -161,24 +161,36 @@ def test_sweep_log_lists_every_invocation_in_start_order_with_its_filters():
     assert _sweep_log([]) == []
 
 
-def test_a_resumed_run_is_charged_its_training_in_every_invocation():
-    from ckil.bench.report import run_cost
+def test_a_resumed_cell_is_charged_its_training_in_every_invocation():
+    from ckil.bench.report import cells_cost
+
+    def run(tau: int, run_s: float, train_s: float, eval_s: float, algo: str = "valuedice") -> dict:
+        return {
+            **_row("figure1", run_s, eval_s, "2026-12-13T10:00:05+0000", algo=algo),
+            "env_id": "CartPole-v1",
+            "variant": "normal",
+            "label": algo,
+            "tau": tau,
+            "train_wall_s": train_s,
+        }
 
     # Trained in one invocation: run_wall_s covers training, evaluation and bookkeeping.
-    assert run_cost({"run_wall_s": 12.0, "train_wall_s": 8.0, "eval_wall_s": 3.0}) == 12.0
-    # Resumed: 2 s of training in the finishing invocation, 100 s recorded by its checkpoint.
-    resumed = {"run_wall_s": 5.0, "train_wall_s": 102.0, "eval_wall_s": 3.0}
-    assert run_cost(resumed) == 105.0
-    assert run_cost({"run_wall_s": 4.0}) == 4.0  # rows without train_wall_s
-    rows = [
-        {**_row("figure1", 5.0, 3.0, "2026-12-13T10:00:05+0000", algo="valuedice"), **resumed},
-        _row("figure1", 12.0, 3.0, "2026-12-13T10:00:06+0000", algo="bc"),
-    ]
+    assert cells_cost([run(1, 12.0, 8.0, 3.0)]) == 12.0
+    # Resumed: 2 s of training in the finishing invocation, 100 s recorded by the checkpoint.
+    resumed = [run(3, 5.0, 102.0, 3.0), run(3, 5.0, 102.0, 3.0)]
+    assert cells_cost(resumed) == 210.0
+    # A batch split into two sub-models: the runs' mean share (6 s each) against their own
+    # fits plus evaluation (2 s and 10 s). Per run the larger would charge 6 + 10 = 16; the
+    # cell costs 12.
+    split = [run(7, 6.0, 1.0, 1.0), run(7, 6.0, 9.0, 1.0)]
+    assert cells_cost(split) == 12.0
+    assert cells_cost([{"run_wall_s": 4.0}]) == 4.0  # rows without train_wall_s
+    rows = [*resumed, run(1, 12.0, 8.0, 3.0, algo="bc")]
     lines = _experiment_times(rows)
-    split = lines.index("### Wall time per algorithm")
-    exp = [ln for ln in lines[:split] if ln.startswith("| figure1")]
-    assert exp == [
-        "| figure1 | 2 | 117 | 6 | 58.5 | 2026-12-13T10:00:05+0000 | 2026-12-13T10:00:06+0000 |"
+    cut = lines.index("### Wall time per algorithm")
+    assert [ln for ln in lines[:cut] if ln.startswith("| figure1")] == [
+        "| figure1 | 3 | 222 | 9 | 74.0 | 2026-12-13T10:00:05+0000 | 2026-12-13T10:00:05+0000 |"
     ]
-    algo = [ln for ln in lines[split:] if ln.startswith("| valuedice")]
-    assert algo == ["| valuedice | 1 | 105 | 102.0 | 3.0 |"]
+    assert [ln for ln in lines[cut:] if ln.startswith("| valuedice")] == [
+        "| valuedice | 2 | 210 | 102.0 | 3.0 |"
+    ]

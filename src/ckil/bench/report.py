@@ -946,29 +946,39 @@ def _protocol(
     return lines
 
 
-def run_cost(row: dict[str, Any]) -> float:
-    """A finished run's cost in worker seconds.
+def cells_cost(rows: list[dict[str, Any]]) -> float:
+    """What these finished runs cost in worker seconds, summed cell by cell.
 
-    ``run_wall_s`` is measured in the invocation that finished the run: its share of the
+    ``run_wall_s`` is measured in the invocation that finished a run: its share of its
     batch's training there, its evaluation and its bookkeeping. ``train_wall_s`` is the
-    training over every invocation, since a resumed fit adds the time its checkpoint
-    recorded. For a run trained in one invocation the first is the larger (it includes the
-    rest); for a resumed one the second is, by the earlier invocations' training. So the
-    cost is the larger of ``run_wall_s`` and ``train_wall_s + eval_wall_s``. Training done
-    after a task's last checkpoint and lost with an interrupted invocation is counted
-    nowhere (at most ``checkpoint_every`` updates per interruption).
+    fit's own training time, over every invocation, since a resumed fit adds the time its
+    checkpoint recorded. A cell (experiment, environment, variant, τ, label) trained in one
+    invocation costs the sum of its ``run_wall_s``, which includes the rest; one that
+    resumed a checkpoint costs more, by the earlier invocations' training, and then the sum
+    of ``train_wall_s + eval_wall_s`` is the larger. So a cell costs the larger of the two
+    sums. (Per run the comparison would overcount: a batch split into sub-models charges
+    each run the batch's mean share, while a run's ``train_wall_s`` is its sub-model's.)
+    Training done after a task's last checkpoint and lost with an interrupted invocation is
+    counted nowhere: at most ``checkpoint_every`` updates per interruption.
     """
-    run = float(row["run_wall_s"])
-    train = row.get("train_wall_s")
-    if train is None:
-        return run
-    return max(run, float(train) + float(row.get("eval_wall_s", 0.0)))
+    cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        key = (r.get("experiment"), r.get("env_id"), r.get("variant"), r.get("tau"), r.get("label"))
+        cells[key].append(r)
+    total = 0.0
+    for rs in cells.values():
+        run = sum(float(r["run_wall_s"]) for r in rs)
+        trained = sum(
+            float(r.get("train_wall_s", 0.0)) + float(r.get("eval_wall_s", 0.0)) for r in rs
+        )
+        total += max(run, trained)
+    return total
 
 
 def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
     """Per experiment: what its runs cost in worker seconds (a batched run is charged its
     share of the batch's training plus its own evaluation; a run that resumed a checkpoint
-    is charged its training over every invocation, see :func:`run_cost`), and when its rows
+    is charged its training over every invocation, see :func:`cells_cost`), and when its rows
     landed; then the same cost per algorithm, training and evaluation apart, which is what
     an estimate of the rest of a sweep multiplies."""
     timed = [r for r in latest if "run_wall_s" in r]
@@ -995,7 +1005,7 @@ def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
 
     def cost(rs: list[dict[str, Any]]) -> tuple[float, float]:
         """Worker seconds of these runs in all, and of their evaluation."""
-        total = sum(run_cost(r) for r in rs)
+        total = cells_cost(rs)
         return total, sum(float(r.get("eval_wall_s", 0.0)) for r in rs)
 
     for exp in sorted(by_exp, key=lambda e: min(r.get("finished_at", "") for r in by_exp[e])):
