@@ -82,12 +82,17 @@ def _fmt(x: float | None, nd: int = 1) -> str:
     return f"{x:.{nd}f}"
 
 
+def _cell_key(r: dict[str, Any]) -> tuple[Any, ...]:
+    """A row's cell: (experiment, environment, variant, τ, label); its repeats share it."""
+    return (r.get("experiment"), r.get("env_id"), r.get("variant"), r.get("tau"), r.get("label"))
+
+
 def _latest(rows: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], int]:
     """The last row of every run key, and how many earlier rows it replaced."""
     by_key: dict[tuple[Any, ...], dict[str, Any]] = {}
     replaced = 0
     for r in rows:
-        key = (r["experiment"], r["env_id"], r["variant"], r["tau"], r["label"], r["repeat"])
+        key = (*_cell_key(r), r["repeat"])
         if key in by_key:
             replaced += 1
         by_key[key] = r
@@ -963,8 +968,7 @@ def cells_cost(rows: list[dict[str, Any]]) -> float:
     """
     cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
-        key = (r.get("experiment"), r.get("env_id"), r.get("variant"), r.get("tau"), r.get("label"))
-        cells[key].append(r)
+        cells[_cell_key(r)].append(r)
     total = 0.0
     for rs in cells.values():
         run = sum(float(r["run_wall_s"]) for r in rs)
@@ -1005,8 +1009,7 @@ def _experiment_times(latest: list[dict[str, Any]]) -> list[str]:
 
     def cost(rs: list[dict[str, Any]]) -> tuple[float, float]:
         """Worker seconds of these runs in all, and of their evaluation."""
-        total = cells_cost(rs)
-        return total, sum(float(r.get("eval_wall_s", 0.0)) for r in rs)
+        return cells_cost(rs), sum(float(r.get("eval_wall_s", 0.0)) for r in rs)
 
     for exp in sorted(by_exp, key=lambda e: min(r.get("finished_at", "") for r in by_exp[e])):
         rs = by_exp[exp]
@@ -1052,8 +1055,7 @@ def _longest_cells(latest: list[dict[str, Any]]) -> list[str]:
     cells: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
     for r in latest:
         if r.get("status") == "ok" and "train_wall_s" in r:
-            key = (r["experiment"], r["env_id"], r["variant"], r["tau"], r["label"])
-            cells[key].append(r)
+            cells[_cell_key(r)].append(r)
     trained = {key: sum(float(r["train_wall_s"]) for r in rs) for key, rs in cells.items()}
     long = [(key, rs) for key, rs in cells.items() if trained[key] >= LONG_CELL_S]
     if not long:
